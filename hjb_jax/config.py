@@ -1,0 +1,299 @@
+"""Typed run configuration (plain dataclasses) and builders of library objects.
+
+Hydra (in ``hjb_jax.cli``) uses these dataclasses as structured-config schemas,
+so an unknown key or a wrong type fails at once; ``validate`` then checks the
+ranges and raises ``ConfigError`` with one line naming the field and the
+allowed range. Nothing here imports Hydra: config is data, objects are code.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the field."""
+
+
+@dataclass
+class ElementConfig:
+    """The element: its shape and its constant velocity (in its own frame)."""
+
+    kind: str = "rectangle"  # rectangle | circle | polygon | random_polygon
+    width: float = 4.0
+    height: float = 2.0
+    radius: float = 1.0
+    vertices: Optional[list] = None
+    n_vertices: int = 8
+    polygon_seed: int = 0
+    velocity: list = field(default_factory=lambda: [0.0, 0.0])
+    role: str = "element"  # goal | obstacle | element (metadata for libraries)
+
+
+@dataclass
+class CostConfig:
+    """Eq. (2) with R = r I, u_c = 0 and constant q_c = q."""
+
+    q: float = 0.5
+    r: float = 1.0
+
+
+@dataclass
+class EnvConfig:
+    """Simulator and exploration settings."""
+
+    dt: float = 0.1
+    max_steps: int = 100
+    domain_radius: float = 5.5  # training disc; the primitive is trusted inside it
+    eval_radius: float = 5.0  # evaluation disc (inside the training disc)
+    explore_u_max: float = 3.0  # exploration inputs may exceed u_max: they must cover u*
+    near_fraction: float = 0.3
+    near_band: float = 1.0
+
+
+@dataclass
+class ModelConfig:
+    type: str = "gp"  # gp | mlp
+    spacing: float = 0.5  # GP base-point grid spacing
+    base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
+    lengthscale: float = 0.75
+    width: int = 64  # MLP
+    depth: int = 2
+
+
+@dataclass
+class TrainerConfig:
+    """How the model is fitted. ``rule``: maximal_subsolution | adam | sgd."""
+
+    name: str = "default"
+    rule: str = "maximal_subsolution"
+    epochs: int = 1
+    n_envs: int = 800
+    n_steps: int = 50
+    chunk: int = 50
+    # maximal_subsolution
+    ridge: float = 1e-3
+    qp_iters: int = 30
+    actor_iters: int = 8
+    n_positivity: int = 2000
+    max_contacts: int = 2000
+    # first-order rules
+    lr: float = 1e-3
+    lr_end: float = 1e-4
+    w_contact: float = 10.0
+    w_subsolution: float = 0.0
+    w_positivity: float = 0.0
+    push_start: float = 0.0
+    push_end: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    element: ElementConfig = field(default_factory=ElementConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    discount: float = 0.1
+    u_max: float = 1.0
+    seed: int = 0
+    out_dir: str = "outputs/train"
+    progress: bool = True
+    figures: bool = True
+    reference: str = "auto"  # auto | grid | none
+
+
+def from_dict(cls, d: dict[str, Any], prefix: str = ""):
+    """Build dataclass ``cls`` from a nested dict; unknown keys raise ``ConfigError``."""
+    if d is None:
+        return cls()
+    known = {f.name: f for f in fields(cls)}
+    kwargs = {}
+    for k, v in d.items():
+        if k not in known:
+            raise ConfigError(f"unknown config key '{prefix}{k}' (allowed: {', '.join(known)})")
+        ft = known[k].default_factory if known[k].default_factory is not dataclass else None  # noqa
+        default = cls()
+        sub = getattr(default, k)
+        kwargs[k] = from_dict(type(sub), v, f"{prefix}{k}.") if is_dataclass(sub) else v
+    return cls(**kwargs)
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def _finite(name, v):
+    try:
+        fv = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number (got {v!r})") from None
+    if not math.isfinite(fv):
+        raise ConfigError(f"{name} must be finite (got {v})")
+    return fv
+
+
+def _positive(name, v):
+    if _finite(name, v) <= 0:
+        raise ConfigError(f"{name} must be > 0 (got {v})")
+
+
+def _nonneg(name, v):
+    if _finite(name, v) < 0:
+        raise ConfigError(f"{name} must be >= 0 (got {v})")
+
+
+def _int_at_least(name, v, lo):
+    if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
+        raise ConfigError(f"{name} must be an integer >= {lo} (got {v!r})")
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Range checks with one clear line per failure; warnings for odd but legal input."""
+    e = cfg.element
+    if e.kind not in ("rectangle", "circle", "polygon", "random_polygon"):
+        raise ConfigError(f"element.kind must be rectangle, circle, polygon or random_polygon "
+                          f"(got {e.kind!r})")
+    if e.kind == "rectangle":
+        _positive("element.width", e.width)
+        _positive("element.height", e.height)
+    if e.kind == "circle":
+        _positive("element.radius", e.radius)
+    if e.kind == "random_polygon":
+        _int_at_least("element.n_vertices", e.n_vertices, 3)
+        _positive("element.radius", e.radius)
+    vel = np.asarray(e.velocity, dtype=float) if e.velocity is not None else None
+    if vel is None or vel.shape != (2,):
+        raise ConfigError(f"element.velocity must be [vx, vy] (got {e.velocity!r})")
+    for i, v in enumerate(vel):
+        _finite(f"element.velocity[{i}]", v)
+    _nonneg("cost.q", cfg.cost.q)
+    _positive("cost.r", cfg.cost.r)
+    if float(cfg.cost.q) == 0.0:
+        warnings.warn("cost.q = 0 is the degenerate published cost: V = 0 is optimal "
+                      "(MATH.md section 1)", stacklevel=2)
+    _nonneg("discount", cfg.discount)
+    _positive("u_max", cfg.u_max)
+    ev = cfg.env
+    _positive("env.dt", ev.dt)
+    _int_at_least("env.max_steps", ev.max_steps, 1)
+    _positive("env.domain_radius", ev.domain_radius)
+    _positive("env.eval_radius", ev.eval_radius)
+    if ev.eval_radius > ev.domain_radius:
+        raise ConfigError(f"env.eval_radius must be <= env.domain_radius ({ev.domain_radius}) "
+                          f"(got {ev.eval_radius})")
+    _positive("env.explore_u_max", ev.explore_u_max)
+    _nonneg("env.near_band", ev.near_band)
+    if not 0.0 <= _finite("env.near_fraction", ev.near_fraction) <= 1.0:
+        raise ConfigError(f"env.near_fraction must be in [0, 1] (got {ev.near_fraction})")
+    speed = float(np.linalg.norm(vel))
+    if speed >= cfg.u_max:
+        warnings.warn(f"element speed {speed:g} >= u_max {cfg.u_max:g}: the agent cannot outrun "
+                      "this element", stacklevel=2)
+    need = speed + math.sqrt(speed**2 + 2 * float(cfg.cost.q))
+    if ev.explore_u_max < need:
+        warnings.warn(f"env.explore_u_max = {ev.explore_u_max:g} does not cover |u*| up to {need:.3g} "
+                      "(|v| + sqrt(|v|^2 + 2q)): V will be overestimated where |u*| is larger "
+                      "(MATH.md section 2)", stacklevel=2)
+    m = cfg.model
+    if m.type not in ("gp", "mlp"):
+        raise ConfigError(f"model.type must be gp or mlp (got {m.type!r})")
+    _positive("model.spacing", m.spacing)
+    _positive("model.lengthscale", m.lengthscale)
+    _nonneg("model.base_margin", m.base_margin)
+    _int_at_least("model.width", m.width, 1)
+    _int_at_least("model.depth", m.depth, 1)
+    t = cfg.trainer
+    if t.rule not in ("maximal_subsolution", "adam", "sgd"):
+        raise ConfigError(f"trainer.rule must be maximal_subsolution, adam or sgd (got {t.rule!r})")
+    if t.rule == "maximal_subsolution" and m.type != "gp":
+        raise ConfigError("trainer.rule=maximal_subsolution needs model=gp (it is a QP in the GP "
+                          "means); use trainer=mlp with model=mlp")
+    for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts"):
+        _int_at_least(f"trainer.{k}", getattr(t, k), 1)
+    _int_at_least("trainer.actor_iters", t.actor_iters, 0)
+    for k in ("lr", "lr_end"):
+        _positive(f"trainer.{k}", getattr(t, k))
+    for k in ("ridge", "w_contact", "w_subsolution", "w_positivity", "push_start", "push_end"):
+        _nonneg(f"trainer.{k}", getattr(t, k))
+    if cfg.reference not in ("auto", "grid", "none"):
+        raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
+    return cfg
+
+
+# ----------------------------------------------------------------------------- builders
+def build_shape(e: ElementConfig):
+    from hjb_jax import geometry
+
+    if e.kind == "random_polygon":
+        return geometry.random_polygon(e.polygon_seed, n_vertices=e.n_vertices, radius=e.radius)
+    try:
+        if e.kind == "rectangle":
+            return geometry.make_shape("rectangle", width=e.width, height=e.height)
+        if e.kind == "circle":
+            return geometry.make_shape("circle", radius=e.radius)
+        return geometry.make_shape("polygon", vertices=e.vertices)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def build_env(cfg: TrainConfig, shape=None, exploring: bool = True):
+    from hjb_jax.cost import Cost
+    from hjb_jax.dynamics import ElementDynamics
+    from hjb_jax.env import EnvParams
+
+    shape = build_shape(cfg.element) if shape is None else shape
+    ev = cfg.env
+    br = float(shape.bounding_radius())
+    if br >= ev.domain_radius:
+        raise ConfigError(f"env.domain_radius ({ev.domain_radius}) must exceed the element's "
+                          f"bounding radius ({br:.3g})")
+    return EnvParams(shape, ElementDynamics(cfg.element.velocity),
+                     Cost(cfg.cost.q, cfg.cost.r * np.eye(2)), dt=ev.dt,
+                     domain_radius=ev.domain_radius,
+                     u_bound=ev.explore_u_max if exploring else cfg.u_max,
+                     max_steps=ev.max_steps, near_fraction=ev.near_fraction, near_band=ev.near_band)
+
+
+def build_model(cfg: TrainConfig, key=None):
+    from hjb_jax.models.gp import GPModel, disc_base_points
+    from hjb_jax.models.mlp import MLPModel
+
+    m = cfg.model
+    if m.type == "gp":
+        base = disc_base_points(cfg.env.domain_radius + m.base_margin, m.spacing)
+        return GPModel(base, m.lengthscale)
+    key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
+    q = float(cfg.cost.q)
+    scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0
+    return MLPModel(key, m.width, m.depth, input_scale=cfg.env.domain_radius, value_scale=scale)
+
+
+def build_rule(cfg: TrainConfig):
+    import optax
+
+    from hjb_jax.hjb import LossWeights
+    from hjb_jax.updates import first_order, maximal_subsolution
+
+    t = cfg.trainer
+    if t.rule == "maximal_subsolution":
+        return maximal_subsolution(reg=t.ridge, qp_iters=t.qp_iters, actor_iters=t.actor_iters,
+                                   n_positivity=t.n_positivity, max_contacts=t.max_contacts)
+    sched = optax.cosine_decay_schedule(t.lr, t.epochs, alpha=t.lr_end / t.lr)
+    tx = optax.adam(sched) if t.rule == "adam" else optax.sgd(sched, momentum=0.9)
+    E = float(t.epochs)
+
+    def weights(epoch):
+        frac = jnp.clip(epoch / E, 0.0, 1.0)
+        push = t.push_start * (t.push_end / t.push_start) ** frac if t.push_start > 0 else 0.0
+        return LossWeights(residual=1.0, contact=t.w_contact, subsolution=t.w_subsolution,
+                           positivity=t.w_positivity, push=push)
+
+    return first_order(tx, weights)

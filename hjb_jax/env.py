@@ -1,0 +1,220 @@
+"""A pure functional element environment: ``reset`` / ``step`` over a state pytree.
+
+One element (a goal or an obstacle) sits at the origin of its frame; the agent's
+state is its relative position ``x`` (MATH.md section 1). An episode is
+
+- *terminated* when ``x`` enters the element set ``S`` (contact / reach),
+- *truncated* at ``max_steps`` or when ``x`` leaves the training disc.
+
+Every function is pure and jittable and vmaps over thousands of episodes (and
+over element parameters: sizes, speeds, costs are traced fields). The learner
+sees only the ``Transition`` records: ``(x, u, xdot_est)`` with ``xdot_est``
+estimated from consecutive states, plus the termination flags.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from hjb_jax.cost import Cost
+from hjb_jax.dynamics import ElementDynamics, clip_norm
+
+
+class EnvParams(eqx.Module):
+    """Everything that defines one element task.
+
+    Attributes:
+        shape: the element set ``S`` (a ``hjb_jax.geometry`` shape).
+        dynamics: relative dynamics (element motion).
+        cost: running cost, Eq. (2).
+        dt: time step of the simulator.
+        domain_radius: radius of the training disc around the element.
+        u_bound: input bound of this environment (the exploration bound during
+            training, ``u_max`` at deployment).
+        near_fraction: fraction of episodes started in the band
+            ``0 < d(x) < near_band`` around the element (the rest start uniformly
+            in the disc). Contacts are what fix ``V = 0`` on ``S``; starting some
+            episodes near the element makes them frequent. This is a choice of the
+            simulator's start distribution, not information given to the learner.
+        near_band: width of that band.
+        max_steps: step limit of an episode (static: it shapes no array, but it
+            is a program constant).
+    """
+
+    shape: eqx.Module
+    dynamics: ElementDynamics
+    cost: Cost
+    dt: Float[Array, ""]
+    domain_radius: Float[Array, ""]
+    u_bound: Float[Array, ""]
+    near_fraction: Float[Array, ""]
+    near_band: Float[Array, ""]
+    max_steps: int = eqx.field(static=True)
+
+    def __init__(self, shape, dynamics=None, cost=None, dt=0.1, domain_radius=5.5, u_bound=1.0,
+                 max_steps=100, near_fraction=0.0, near_band=1.0):
+        self.shape = shape
+        self.dynamics = ElementDynamics() if dynamics is None else dynamics
+        self.cost = Cost() if cost is None else cost
+        self.dt = jnp.asarray(dt, jnp.float32)
+        self.domain_radius = jnp.asarray(domain_radius, jnp.float32)
+        self.u_bound = jnp.asarray(u_bound, jnp.float32)
+        self.near_fraction = jnp.asarray(near_fraction, jnp.float32)
+        self.near_band = jnp.asarray(near_band, jnp.float32)
+        self.max_steps = int(max_steps)
+
+
+class EnvState(NamedTuple):
+    """State of one episode: relative position (2,), step count, RNG key."""
+
+    x: Float[Array, " 2"]
+    t: Int[Array, ""]
+    key: PRNGKeyArray
+
+
+class Transition(NamedTuple):
+    """One observed transition (what the learner may read).
+
+    Attributes:
+        x: (2,) state before the step.
+        u: (2,) applied (clipped) input.
+        xdot: (2,) finite-difference estimate ``(x_next - x) / dt``.
+        x_next: (2,) state after the step.
+        cost: running cost ``C(x, u)`` (the learner knows its own cost).
+        terminated: the step entered ``S``.
+        truncated: step limit reached or the disc was left.
+    """
+
+    x: Float[Array, " 2"]
+    u: Float[Array, " 2"]
+    xdot: Float[Array, " 2"]
+    x_next: Float[Array, " 2"]
+    cost: Float[Array, ""]
+    terminated: Bool[Array, ""]
+    truncated: Bool[Array, ""]
+
+
+def _disc(key, radius, n):
+    k1, k2 = jax.random.split(key)
+    r = radius * jnp.sqrt(jax.random.uniform(k1, (n,)))
+    th = jax.random.uniform(k2, (n,), maxval=2 * jnp.pi)
+    return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
+
+
+def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Float[Array, " 2"]:
+    """A start state in the training disc, outside ``S`` (rejection sampling).
+
+    Uniform in the disc with probability ``1 - near_fraction``, else uniform in
+    the band ``0 < d < near_band`` intersected with the disc.
+    """
+    k1, k2 = jax.random.split(key)
+    cand = _disc(k1, params.domain_radius, n_tries)
+    d = params.shape.sdf(cand)
+    near = jax.random.uniform(k2) < params.near_fraction
+    ok = (d > 0.0) & (~near | (d < params.near_band))
+    ok_any = (d > 0.0)
+    idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(ok_any))
+    return cand[idx]
+
+
+def reset(params: EnvParams, key: PRNGKeyArray) -> EnvState:
+    """Start an episode at a random state of the training disc, outside ``S``."""
+    key, sub = jax.random.split(key)
+    return EnvState(x=sample_state(params, sub), t=jnp.zeros((), jnp.int32), key=key)
+
+
+def step(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
+    """Advance one step of ``dt`` under input ``u`` (clipped to ``|u| <= u_bound``).
+
+    Returns:
+        ``(next_state, transition)``. ``next_state`` has *not* been reset; use
+        ``auto_reset`` (or ``step_auto_reset``) to start a new episode on ``done``.
+    """
+    u = clip_norm(u, params.u_bound)
+    x_next = params.dynamics.integrate(state.x, u, params.dt)
+    terminated = params.shape.sdf(x_next) <= 0.0
+    # Contact is an event: like an ODE solver with event detection, the simulator
+    # ends the step at the first crossing of the boundary (bisection on the
+    # fraction of the step), so the terminal state lies on the boundary of S.
+    tau = jnp.where(terminated, _contact_fraction(params, state.x, u), 1.0)
+    x_next = jnp.where(terminated, params.dynamics.integrate(state.x, u, tau * params.dt), x_next)
+    t = state.t + 1
+    truncated = (~terminated) & ((t >= params.max_steps)
+                                 | (jnp.linalg.norm(x_next) > params.domain_radius))
+    tr = Transition(x=state.x, u=u, xdot=(x_next - state.x) / (tau * params.dt), x_next=x_next,
+                    cost=params.cost(state.x, u), terminated=terminated, truncated=truncated)
+    return EnvState(x=x_next, t=t, key=state.key), tr
+
+
+def _contact_fraction(params: EnvParams, x, u, iters: int = 20):
+    """Smallest step fraction in (0, 1] whose end point is in S (bisection; S is entered once)."""
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        inside = params.shape.sdf(params.dynamics.integrate(x, u, mid * params.dt)) <= 0.0
+        return jnp.where(inside, lo, mid), jnp.where(inside, mid, hi)
+
+    _, hi = jax.lax.fori_loop(0, iters, body, (jnp.float32(0.0), jnp.float32(1.0)))
+    return hi
+
+
+def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
+    """``step``, then ``reset`` in place when the episode ended (keeps shapes for ``scan``)."""
+    nxt, tr = step(params, state, u)
+    key, sub = jax.random.split(nxt.key)
+    fresh = reset(params, sub)
+    done = tr.terminated | tr.truncated
+    out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt._replace(key=key))
+    return out._replace(key=key), tr
+
+
+def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
+    """Inputs uniform in the disc ``|u| <= radius`` (the default exploration policy)."""
+    k1, k2 = jax.random.split(key)
+    r = radius * jnp.sqrt(jax.random.uniform(k1, shape))
+    th = jax.random.uniform(k2, shape, maxval=2 * jnp.pi)
+    return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
+
+
+def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: int,
+                    policy=None, uniform_fraction=1.0, noise=0.3) -> Transition:
+    """Collect ``n_envs x n_steps`` exploration transitions.
+
+    Each input is, with probability ``uniform_fraction``, uniform in
+    ``|u| <= params.u_bound``; otherwise ``policy(x) + noise * N(0, I)`` (then
+    clipped to the bound). Identity (5) of MATH.md holds for every input, so any
+    exploration policy gives valid data; sampling around the current policy makes
+    the subsolution constraints bind where it matters. Episodes are vmapped over
+    ``n_envs`` and scanned over ``n_steps`` with auto-reset.
+
+    Args:
+        policy: ``(n, 2) -> (n, 2)`` (e.g. a model's ``policy``) or ``None``.
+
+    Returns:
+        a ``Transition`` whose leaves have leading shape ``(n_steps, n_envs)``.
+    """
+    k_reset, k_act = jax.random.split(key)
+    states = jax.vmap(reset, (None, 0))(params, jax.random.split(k_reset, n_envs))
+
+    def body(states, k):
+        k1, k2, k3 = jax.random.split(k, 3)
+        u = uniform_ball(k1, params.u_bound, (n_envs,))
+        if policy is not None:
+            u_pol = policy(states.x) + noise * jax.random.normal(k2, (n_envs, 2))
+            coin = jax.random.uniform(k3, (n_envs, 1)) < uniform_fraction
+            u = jnp.where(coin, u, u_pol)
+        return jax.vmap(step_auto_reset, (None, 0, 0))(params, states, u)
+
+    _, trs = jax.lax.scan(body, states, jax.random.split(k_act, n_steps))
+    return trs
+
+
+def flatten(tr: Transition) -> Transition:
+    """Merge leading axes: leaves become ``(N, ...)``."""
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), tr)

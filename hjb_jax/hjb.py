@@ -1,0 +1,125 @@
+"""The HJB advantages and loss of Eq. (6) of MATH.md, and branch diagnostics.
+
+    A_critic = C(x, u) + grad V(x)^T xdot - lambda V(x)
+    A_actor  = 1/2 (u - u*(x))^T R (u - u*(x))
+    loss     = 1/2 (A_actor - A_critic)^2   (+ V = 0 on S)
+
+Least squares on (6) alone cannot tell the value function from the other a.e.
+solutions of the PDE (MATH.md section 2). The value function is the *maximal
+subsolution*: ``A_critic >= 0`` for every observed ``(x, u, xdot)`` and, among
+those, the largest. The loss therefore carries two optional branch-selection
+terms, a subsolution penalty and a push toward larger ``V``, and
+``branch_report`` checks a candidate against the data.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from hjb_jax.cost import Cost
+from hjb_jax.env import Transition
+
+
+class LossWeights(eqx.Module):
+    """Weights of the loss terms (traced: they may be annealed by a schedule).
+
+    Attributes:
+        residual: Eq. (6) residual.
+        contact: ``1/2 V(x_contact)^2`` on terminated transitions.
+        subsolution: ``1/2 relu(-A_critic)^2`` (hinge on the subsolution condition).
+        positivity: ``1/2 relu(-V)^2``.
+        push: coefficient of ``-mean V`` (the push toward the maximal subsolution).
+    """
+
+    residual: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1.0)
+    contact: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=10.0)
+    subsolution: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+    positivity: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+    push: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+
+
+class Advantages(NamedTuple):
+    """Per-transition quantities, each (N,)."""
+
+    actor: Float[Array, " N"]
+    critic: Float[Array, " N"]
+    value: Float[Array, " N"]
+
+
+def advantages(model, tr: Transition, cost: Cost, discount) -> Advantages:
+    """Eq. (6) advantages on a flat batch of transitions (leaves (N, ...))."""
+    V = model.value(tr.x)
+    gV = model.grad_value(tr.x)
+    us = model.policy(tr.x)
+    a_critic = tr.cost + jnp.sum(gV * tr.xdot, -1) - discount * V
+    a_actor = cost.quad(tr.u, us)
+    return Advantages(actor=a_actor, critic=a_critic, value=V)
+
+
+def _masked_mean(v, mask):
+    m = mask.astype(v.dtype)
+    return jnp.sum(v * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def loss_terms(model, tr: Transition, cost: Cost, discount) -> dict[str, Array]:
+    """Every term of the loss, unweighted, as scalars (see ``LossWeights``)."""
+    adv = advantages(model, tr, cost, discount)
+    v_contact = model.value(tr.x_next)
+    return {
+        "residual": 0.5 * jnp.mean((adv.actor - adv.critic) ** 2),
+        "contact": 0.5 * _masked_mean(v_contact**2, tr.terminated),
+        "subsolution": 0.5 * jnp.mean(jax.nn.relu(-adv.critic) ** 2),
+        "positivity": 0.5 * jnp.mean(jax.nn.relu(-adv.value) ** 2),
+        "push": -jnp.mean(adv.value),
+    }
+
+
+def hjb_loss(model, tr: Transition, cost: Cost, discount, weights: LossWeights):
+    """Weighted loss and its terms: ``(scalar, dict)``."""
+    terms = loss_terms(model, tr, cost, discount)
+    total = sum(getattr(weights, k) * v for k, v in terms.items())
+    return total, terms
+
+
+class BranchReport(NamedTuple):
+    """How a candidate ``V`` fares against the value-function branch.
+
+    Attributes:
+        residual_rms: RMS of the Eq. (6) residual (small for *every* a.e. solution).
+        subsolution_violation: mean of ``relu(-A_critic)`` relative to mean cost.
+        min_value: smallest ``V`` over the sampled states (the value is >= 0).
+        rollout_gap: mean of ``(J_pi - V) / max(V, eps)`` where ``J_pi`` is the
+            Monte-Carlo cost of the greedy policy from sampled starts. For a
+            subsolution ``V``, ``V <= V_true <= J_pi``; a gap near 0 certifies
+            that ``V`` is the value function, a large gap flags a wrong branch
+            (phantom targets, wrong kink orientation, the negative branch).
+    """
+
+    residual_rms: Float[Array, ""]
+    subsolution_violation: Float[Array, ""]
+    min_value: Float[Array, ""]
+    rollout_gap: Float[Array, ""]
+
+
+def branch_report(model, tr: Transition, cost: Cost, discount, env_params, key,
+                  n_starts: int = 256, horizon: int = 400) -> BranchReport:
+    """Check a candidate against the maximal-subsolution characterisation (model-free).
+
+    Uses only observed transitions and closed-loop rollouts of the candidate's
+    own policy in the environment (no access to ``f`` or ``g``).
+    """
+    from hjb_jax.evaluate import rollout_cost  # local: evaluate imports this module
+
+    adv = advantages(model, tr, cost, discount)
+    res = jnp.sqrt(jnp.mean((adv.actor - adv.critic) ** 2))
+    viol = jnp.mean(jax.nn.relu(-adv.critic)) / jnp.mean(tr.cost)
+    starts, J = rollout_cost(model, env_params, key, n_starts, horizon, discount)
+    V0 = model.value(starts)
+    gap = jnp.mean((J - V0) / jnp.maximum(jnp.abs(V0), 0.1))
+    return BranchReport(residual_rms=res, subsolution_violation=viol,
+                        min_value=jnp.min(adv.value), rollout_gap=gap)

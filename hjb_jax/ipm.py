@@ -1,0 +1,134 @@
+"""A dense primal-dual interior-point solver for small convex QPs, in pure JAX.
+
+    minimise  1/2 z^T P z + c^T z    subject to   A z <= b,
+
+with ``P`` symmetric positive definite (n, n), ``A`` (M, n), ``b`` (M,). It is the
+engine of the maximal-subsolution critic fit (``hjb_jax.updates``): n is the
+number of GP base points (hundreds), M the number of sampled transitions (tens of
+thousands), so each iteration is dominated by forming ``A^T W A`` (M n^2 flops)
+and one Cholesky factorisation (n^3 / 3).
+
+Algorithm: Mehrotra predictor-corrector on the slack form ``A z + s = b``,
+``s, y >= 0``, with an iteration budget under ``lax.while_loop`` (early exit at tolerance) (one trace,
+no host round trips) and a convergence flag. The start ``z = 0`` need not be
+feasible: the method is an infeasible-start path-following one.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+
+class IPMResult(NamedTuple):
+    """Solution and diagnostics.
+
+    Attributes:
+        z: (n,) primal solution.
+        y: (M,) constraint multipliers (>= 0).
+        gap: final mean complementarity ``s^T y / M``.
+        primal_residual: ``max(A z - b, 0)`` infinity norm.
+        dual_residual: infinity norm of ``P z + c + A^T y``, relative to ``1 + |c| + |A^T y|``.
+        converged: both residuals and the gap below tolerance.
+        iterations: predictor-corrector iterations taken (stops early at ``tol``).
+    """
+
+    z: Float[Array, " n"]
+    y: Float[Array, " M"]
+    gap: Float[Array, ""]
+    primal_residual: Float[Array, ""]
+    dual_residual: Float[Array, ""]
+    converged: Bool[Array, ""]
+    iterations: jax.Array
+
+
+def _max_step(v, dv):
+    """Largest a in (0, 1] with v + a dv >= 0 (v > 0)."""
+    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+
+def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n"],
+             b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
+             reg: float = 1e-5, hessian_dtype=None) -> IPMResult:
+    """Solve the QP above (see module docstring). Pure, jittable, vmappable.
+
+    Args:
+        P: (n, n) SPD Hessian.  c: (n,) linear term.
+        A: (M, n) constraint rows (scale them to unit norm for conditioning).
+        b: (M,) right-hand sides.
+        iters: fixed number of predictor-corrector iterations.
+        tol: convergence tolerance, relative to ``1 + |b|_inf`` / ``1 + |c|_inf``.
+        reg: diagonal regularisation of the Newton matrix, relative to its trace.
+        hessian_dtype: dtype in which ``A^T W A`` (the M n^2 part) is formed, e.g.
+            float32 inside a float64 solve: twice as fast, and the residuals,
+            factorisation and updates stay in the solve's dtype, so the iteration
+            still converges (inexact Newton directions).
+    """
+    hd = c.dtype if hessian_dtype is None else hessian_dtype
+    A_h = A.astype(hd)
+    n, M = c.shape[0], b.shape[0]
+    dt = c.dtype
+    z = jnp.zeros(n, dt)
+    s = jnp.maximum(b - A @ z, 1.0)
+    y = jnp.ones(M, dt)
+    eye = jnp.eye(n, dtype=dt)
+
+    def newton(z, s, y, rc):
+        rd = P @ z + c + A.T @ y
+        rp = A @ z + s - b
+        w = y / s
+        H = P + ((A_h.T * w.astype(hd)) @ A_h).astype(dt)
+        H = H + reg * (jnp.trace(H) / n) * eye
+        L = jnp.linalg.cholesky(H)
+
+        def solve(rc):
+            rhs = -rd - A.T @ (w * rp - rc / s)
+            dz = jax.scipy.linalg.cho_solve((L, True), rhs)
+            ds = -rp - A @ dz
+            dy = -(rc + y * ds) / s
+            return dz, ds, dy
+
+        return solve
+
+    def body(_, carry):
+        z, s, y = carry
+        mu = jnp.dot(s, y) / M
+        solve = newton(z, s, y, None)
+        dz_a, ds_a, dy_a = solve(s * y)
+        a_aff = jnp.minimum(_max_step(s, ds_a), _max_step(y, dy_a))
+        mu_aff = jnp.dot(s + a_aff * ds_a, y + a_aff * dy_a) / M
+        sigma = (mu_aff / jnp.maximum(mu, 1e-30)) ** 3
+        dz, ds, dy = solve(s * y + ds_a * dy_a - sigma * mu)
+        a = 0.99 * jnp.minimum(_max_step(s, ds), _max_step(y, dy))
+        new = (z + a * dz, jnp.maximum(s + a * ds, 1e-30), jnp.maximum(y + a * dy, 1e-30))
+        # A failed factorisation (round-off at the end of the path) keeps the last iterate.
+        bad = ~(jnp.all(jnp.isfinite(new[0])) & jnp.all(jnp.isfinite(new[2])))
+        return jax.tree.map(lambda o, n_: jnp.where(bad, o, n_), (z, s, y), new)
+
+    def small(z, s, y):
+        pres = jnp.max(jnp.abs(A @ z + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
+        aty = A.T @ y
+        dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
+        return (pres < tol) & (dres < tol) & (jnp.dot(s, y) / max(M, 1) < 0.1 * tol)
+
+    def cond(carry):
+        k, z, s, y = carry
+        return (k < iters) & ~small(z, s, y)
+
+    def step(carry):
+        k, z, s, y = carry
+        return (k + 1,) + body(k, (z, s, y))
+
+    n_it, z, s, y = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y))
+    pres = jnp.max(jnp.maximum(A @ z - b, 0.0), initial=0.0)
+    aty = A.T @ y
+    dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
+    gap = jnp.dot(s, y) / max(M, 1)
+    ok = ((pres <= tol * (1 + jnp.max(jnp.abs(b), initial=0.0)))
+          & (dres <= 1e2 * tol) & (gap <= tol))
+    return IPMResult(z=z, y=y, gap=gap, primal_residual=pres, dual_residual=dres, converged=ok,
+                     iterations=n_it)

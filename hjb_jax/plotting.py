@@ -1,0 +1,103 @@
+"""Figures: V contours with the element drawn, the u* vector field, the training set-up.
+
+Matplotlib with the non-interactive Agg backend; nothing is drawn on import.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw_element(ax, shape, **kw):
+    o = np.asarray(shape.outline())
+    ax.fill(o[:, 0], o[:, 1], color=kw.get("color", "0.3"), alpha=kw.get("alpha", 0.9), zorder=3)
+
+
+def _grid(radius, n):
+    g = np.linspace(-radius, radius, n, dtype=np.float32)
+    X, Y = np.meshgrid(g, g, indexing="xy")
+    return X, Y, np.stack([X.ravel(), Y.ravel()], -1)
+
+
+def value_contours(ax, prim, radius=5.0, n=121, title=None, levels=20):
+    X, Y, P = _grid(radius, n)
+    V = np.asarray(prim.value(jnp.asarray(P))).reshape(X.shape)
+    mask = (np.linalg.norm(P, axis=1) > radius).reshape(X.shape) | np.asarray(
+        prim.shape.sdf(jnp.asarray(P)) <= 0).reshape(X.shape)
+    V = np.ma.array(V, mask=mask)
+    cs = ax.contourf(X, Y, V, levels=levels, cmap="viridis")
+    ax.contour(X, Y, V, levels=levels, colors="k", linewidths=0.3)
+    _draw_element(ax, prim.shape)
+    ax.set_aspect("equal")
+    ax.set_title(title or "V")
+    return cs
+
+
+def policy_field(ax, prim, radius=5.0, n=21, title=None):
+    X, Y, P = _grid(radius, n)
+    keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(prim.shape.sdf(jnp.asarray(P)) > 0)
+    P = P[keep]
+    U = np.asarray(prim.policy(jnp.asarray(P)))
+    sp = np.linalg.norm(U, axis=1)
+    q = ax.quiver(P[:, 0], P[:, 1], U[:, 0], U[:, 1], sp, cmap="plasma", angles="xy")
+    _draw_element(ax, prim.shape)
+    v = np.asarray(prim.velocity)
+    if np.any(v):
+        ax.annotate("", xy=tuple(v * 2), xytext=(0, 0),
+                    arrowprops=dict(arrowstyle="->", color="red", lw=2), zorder=4)
+    ax.set_aspect("equal")
+    ax.set_xlim(-radius, radius)
+    ax.set_ylim(-radius, radius)
+    ax.set_title(title or "u*")
+    return q
+
+
+def primitive_figures(prim, out_dir, eval_radius=5.0) -> list[Path]:
+    """Write ``value.png``, ``policy.png`` and ``setup.png`` into ``out_dir``."""
+    plt = _plt()
+    out = Path(out_dir)
+    paths = []
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    cs = value_contours(ax, prim, eval_radius)
+    fig.colorbar(cs, ax=ax)
+    fig.tight_layout()
+    paths.append(out / "value.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    q = policy_field(ax, prim, eval_radius)
+    fig.colorbar(q, ax=ax, label="|u*|")
+    fig.tight_layout()
+    paths.append(out / "policy.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    th = np.linspace(0, 2 * np.pi, 200)
+    R = float(prim.domain_radius)
+    ax.plot(R * np.cos(th), R * np.sin(th), "b-", label="training domain")
+    ax.plot(eval_radius * np.cos(th), eval_radius * np.sin(th), "g--", label="evaluation disc")
+    base = getattr(prim.model, "base", None)
+    if base is not None:
+        b = np.asarray(base)
+        ax.plot(b[:, 0], b[:, 1], "k.", ms=2, label="GP base points")
+    _draw_element(ax, prim.shape)
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title("training set-up")
+    fig.tight_layout()
+    paths.append(out / "setup.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths

@@ -1,0 +1,196 @@
+"""A trained element primitive: V, u*, frame, motion, domain; save and load.
+
+A primitive works in its element's frame (MATH.md section 6). It carries the
+cost, discount, motion and training domain it was trained with, so that the
+composer can refuse a mismatched use. On disk a primitive directory holds
+
+    primitive.json   format version, resolved config (shape, motion, cost,
+                     discount, domain, model spec) and metrics; plain JSON
+    model/           an orbax checkpoint of the model's arrays (no pickle)
+
+and is written atomically (to a temporary sibling, then renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjb_jax import geometry
+from hjb_jax.cost import Cost
+from hjb_jax.models.gp import GPModel
+from hjb_jax.models.mlp import MLPModel
+
+FORMAT_VERSION = 1
+
+
+class Primitive(eqx.Module):
+    """A learned element: ``value``/``policy`` in element coordinates, jittable.
+
+    Attributes:
+        model: the critic/actor (``GPModel`` or ``MLPModel``).
+        shape: element set ``S`` (for drawing and for checks; never read by the model).
+        velocity: (2,) element velocity the primitive was trained with (its frame).
+        cost: running cost it was trained with.
+        discount: lambda.
+        domain_radius: radius of the training disc: trusted only inside it.
+        u_max: deployment input bound.
+        kind: ``"goal"`` or ``"obstacle"`` or ``"element"`` (static metadata).
+    """
+
+    model: eqx.Module
+    shape: eqx.Module
+    velocity: jax.Array
+    cost: Cost
+    discount: jax.Array
+    domain_radius: jax.Array
+    u_max: jax.Array
+    kind: str = eqx.field(static=True, default="element")
+
+    def value(self, x):
+        """V: (N, 2) -> (N,)."""
+        return self.model.value(x)
+
+    def policy(self, x):
+        """u*: (N, 2) -> (N, 2)."""
+        return self.model.policy(x)
+
+    def grad_value(self, x):
+        return self.model.grad_value(x)
+
+    def in_domain(self, x):
+        """(N, 2) -> (N,) bool: inside the training disc."""
+        return jnp.linalg.norm(x, axis=-1) <= self.domain_radius
+
+    @property
+    def motion(self) -> dict[str, Any]:
+        return {"velocity": np.asarray(self.velocity).tolist()}
+
+
+def model_spec(model) -> dict[str, Any]:
+    """JSON description of a model sufficient to rebuild its skeleton."""
+    if isinstance(model, GPModel):
+        return {"type": "gp", "n_base": int(model.n_base), "lengthscale": float(model.lengthscale)}
+    if isinstance(model, MLPModel):
+        return {"type": "mlp", "width": int(model.critic.width_size),
+                "depth": int(model.critic.depth), "input_scale": float(model.input_scale),
+                "value_scale": float(model.value_scale)}
+    raise TypeError(f"unknown model type {type(model).__name__}")
+
+
+def _skeleton(spec: dict[str, Any]):
+    if spec["type"] == "gp":
+        n = spec["n_base"]
+        return GPModel(np.zeros((n, 2), np.float32), spec["lengthscale"],
+                       kinv=np.zeros((n, n), np.float32))
+    if spec["type"] == "mlp":
+        return MLPModel(jax.random.PRNGKey(0), spec["width"], spec["depth"], spec["input_scale"],
+                        spec["value_scale"])
+    raise ValueError(f"primitive.json: model.type must be 'gp' or 'mlp' (got {spec['type']!r})")
+
+
+def save_primitive(directory, prim: Primitive, config: dict | None = None,
+                   metrics: dict | None = None) -> Path:
+    """Write ``prim`` into ``directory`` (created if needed); returns the path.
+
+    The write is atomic per file: the model checkpoint goes to a temporary
+    sibling that is renamed into place, and ``primitive.json`` (written last,
+    through ``os.replace``) is the commit marker; a directory without it is not a
+    primitive. Other files in ``directory`` are left alone.
+    """
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).absolute()
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".model.tmp-", dir=directory))
+    try:
+        leaves = jax.tree.leaves(eqx.filter(prim.model, eqx.is_array))
+        arrays = {f"a{i:03d}": np.asarray(v) for i, v in enumerate(leaves)}
+        with ocp.StandardCheckpointer() as ckpt:
+            ckpt.save(tmp / "model", arrays)
+            ckpt.wait_until_finished()
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "kind": prim.kind,
+            "shape": geometry.shape_to_dict(prim.shape),
+            "velocity": np.asarray(prim.velocity).tolist(),
+            "cost": {"q": float(prim.cost.q), "R": np.asarray(prim.cost.R).tolist(),
+                     "u_c": np.asarray(prim.cost.u_c).tolist()},
+            "discount": float(prim.discount),
+            "domain_radius": float(prim.domain_radius),
+            "u_max": float(prim.u_max),
+            "model": model_spec(prim.model),
+            "n_leaves": len(arrays),
+            "config": config or {},
+            "metrics": metrics or {},
+        }
+        meta_tmp = tmp / "primitive.json"
+        meta_tmp.write_text(json.dumps(meta, indent=2))
+        final = directory / "model"
+        if final.exists():
+            old = directory / f".model.old-{os.getpid()}"
+            os.replace(final, old)
+            shutil.rmtree(old, ignore_errors=True)
+        os.replace(tmp / "model", final)
+        os.replace(meta_tmp, directory / "primitive.json")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return directory
+
+
+class PrimitiveLoadError(ValueError):
+    """A primitive directory is missing, truncated, corrupted or of another version."""
+
+
+def load_primitive(directory) -> Primitive:
+    """Read a primitive written by ``save_primitive`` (or ``hjb-train``)."""
+    import orbax.checkpoint as ocp
+
+    d = Path(directory)
+    meta_path = d / "primitive.json"
+    if not meta_path.is_file():
+        raise PrimitiveLoadError(f"{d}: not a primitive directory (no primitive.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PrimitiveLoadError(f"{meta_path}: corrupted JSON ({e})") from None
+    ver = meta.get("format_version")
+    if ver != FORMAT_VERSION:
+        raise PrimitiveLoadError(
+            f"{meta_path}: format_version {ver!r} is not supported (this hjb_jax reads {FORMAT_VERSION})")
+    try:
+        skel = _skeleton(meta["model"])
+        leaves, treedef = jax.tree.flatten(eqx.filter(skel, eqx.is_array))
+        if len(leaves) != meta["n_leaves"]:
+            raise PrimitiveLoadError(f"{d}: model has {meta['n_leaves']} arrays, expected {len(leaves)}")
+        target = {f"a{i:03d}": np.zeros(v.shape, v.dtype) for i, v in enumerate(leaves)}
+        with ocp.StandardCheckpointer() as ckpt:
+            arrays = ckpt.restore((d / "model").absolute(), target)
+        new = [jnp.asarray(arrays[f"a{i:03d}"]) for i in range(len(leaves))]
+        model = eqx.combine(jax.tree.unflatten(treedef, new), skel)
+        shape = geometry.shape_from_dict(meta["shape"])
+        c = meta["cost"]
+        return Primitive(model=model, shape=shape, velocity=jnp.asarray(meta["velocity"], jnp.float32),
+                         cost=Cost(c["q"], c["R"], c["u_c"]), discount=jnp.float32(meta["discount"]),
+                         domain_radius=jnp.float32(meta["domain_radius"]),
+                         u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"))
+    except PrimitiveLoadError:
+        raise
+    except (KeyError, TypeError) as e:
+        raise PrimitiveLoadError(f"{meta_path}: missing or malformed field {e}") from None
+    except Exception as e:  # orbax / tensorstore errors on truncated or corrupted data
+        raise PrimitiveLoadError(f"{d}: cannot read the model checkpoint ({type(e).__name__}: {e})") from None
+
+
+def read_metadata(directory) -> dict:
+    """The ``primitive.json`` of a primitive directory (no arrays loaded)."""
+    return json.loads((Path(directory) / "primitive.json").read_text())

@@ -1,0 +1,543 @@
+"""The composer's QCQP: project onto half-planes intersected with a ball.
+
+Eq. (12) of MATH.md: every control step the composer solves
+
+    u = argmin_u |u - u_ref|^2   s.t.   G u <= h,   |u| <= u_max,
+
+one row of ``G u <= h`` per active obstacle (Eq. (11)). ``solve`` is pure JAX
+and works under ``jit`` and ``vmap``. For ``m = 2`` (the composer's case) it is
+exact: it enumerates every candidate active set, O(M^2) candidate points,
+vectorised. For other ``m`` it runs a fixed-length two-phase log-barrier
+Newton method. ``solve_piqp`` is a NumPy cross-check through PIQP, with the
+ball replaced by an inscribed polygon; it is not jittable.
+
+Conventions shared by both solvers:
+
+* Rows are normalised, ``a_i = G_i / |G_i|`` and ``b_i = h_i / |G_i|``, so a
+  violation ``a_i u - b_i`` is a distance in units of ``u``. A row whose
+  largest entry is below ``zero_row_tol`` is a *zero row*: ``0 u <= h_i`` holds
+  iff ``h_i >= 0`` and no ``u`` can change that.
+* ``violation`` is ``max(0, max_i (a_i u - b_i), max_{zero rows} -h_i)``.
+* ``feasible`` is True iff every non-zero row holds within
+  ``feas_tol * (u_max + |u_ref|)`` and every zero row has ``h_i >= 0``.
+* When the non-zero rows cannot all hold inside the ball, the returned ``u`` is
+  a *least-violating* input: it minimises the largest normalised violation
+  ``t(u) = max_i (a_i u - b_i)`` over the non-zero rows and ``|u| <= u_max``, and
+  among those minimisers it is the one closest to ``u_ref`` (computed as the
+  projection onto the rows relaxed by ``t* + tol``). Zero rows do not enter
+  that choice, since no ``u`` changes them. The result never holds NaN, and
+  ``|u| <= u_max`` up to rounding.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+# Offsets b_i / u_max are clipped to this range inside the solvers. A row with
+# b_i > u_max holds everywhere in the ball, so the upper clip changes nothing;
+# the lower clip only caps violations of rows missed by more than 1e6 u_max.
+_B_LO, _B_HI = -1e6, 3.0
+
+
+class QPSolution(NamedTuple):
+    """Solution of Eq. (12); a pytree, so it batches under ``vmap``.
+
+    Attributes:
+        u: (m,) the returned input.
+        feasible: () bool, see the module docstring.
+        violation: () max normalised violation of ``u`` (>= 0).
+        converged: () bool; always True for the exact ``m = 2`` path, the
+            barrier's final Newton decrement test otherwise.
+        active: (M,) bool, rows within tolerance of ``max(0, worst violation)``.
+        iterations: () int32, Newton steps taken (0 for the exact path).
+    """
+
+    u: Float[Array, " m"]
+    feasible: Bool[Array, ""]
+    violation: Float[Array, ""]
+    converged: Bool[Array, ""]
+    active: Bool[Array, " M"]
+    iterations: Int[Array, ""]
+
+
+def _float_dtype(*xs):
+    dtype = jnp.result_type(*xs)
+    return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+
+
+def _cross(p, q):
+    return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
+
+def _perp(p):
+    return jnp.stack([-p[..., 1], p[..., 0]], axis=-1)
+
+
+def _max_rows(points, a, b):
+    """max_i (a_i p - b_i) for each point; points (K, m), a (M, m), b (M,) -> (K,).
+
+    Written as broadcast multiply-adds (not a matmul) so that XLA fuses it with
+    the reduction; under vmap a batched tiny matmul is far slower on CPU.
+    """
+    res = sum(points[:, None, k] * a[None, :, k] for k in range(a.shape[1])) - b
+    return jnp.max(res, axis=-1, initial=-jnp.inf)
+
+
+def _rows_dot(a, x):
+    """a (M, m) times x (m,) -> (M,) as multiply-adds."""
+    return sum(a[:, k] * x[k] for k in range(a.shape[1]))
+
+
+def _normalise_rows(G, h, zero_row_tol):
+    """Unit rows. G (M, m), h (M,) -> a (M, m), b (M,), zero (M,) bool."""
+    scale = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+    zero = scale <= zero_row_tol
+    s = jnp.where(zero, 1.0, scale)
+    Gs, hs = G / s[:, None], h / s
+    n = jnp.where(zero, 1.0, jnp.linalg.norm(Gs, axis=1))
+    return Gs / n[:, None], hs / n, zero
+
+
+# ----------------------------------------------------------------------------
+# Exact m = 2 path, in unit-disk coordinates x = u / u_max.
+# ----------------------------------------------------------------------------
+
+
+def _project_disk(r, a, b, tol):
+    """Exact projection of r onto {a x <= b} ∩ {|x| <= 1} in the plane.
+
+    The optimum lies in the relative interior of a face of the feasible set:
+    the interior (r itself), an arc (r / |r|), a straight edge (projection onto
+    one line) or a vertex (two lines meet, or a line meets the circle). All
+    those points are candidates (1 + 3M + M(M-1)/2 of them); the answer is the
+    feasible candidate nearest to r.
+
+    Nearness is scored robustly. |c - r|^2 cannot tell apart two points of one
+    line closer than sqrt(eps |c - r|) (each is off the line by rounding, which
+    enters the objective at first order, while their separation enters at
+    second order). So a point c of line i is scored by Pythagoras,
+    d_i^2 + (t_i.(c - r))^2 with d_i = a_i r - b_i and t_i the line's
+    direction, and a vertex of lines i and j by the larger of its two scores;
+    and r / max(1, |r|) wins outright whenever it is feasible.
+
+    Args:
+        r: (2,) target. a: (M, 2) unit rows. b: (M,) offsets. tol: () slack
+            allowed on rows (and, relatively, on the disk).
+
+    Returns:
+        x: (2,) with |x| <= 1. found: () bool, some candidate was feasible.
+    """
+    M = a.shape[0]
+    t = _perp(a)
+    dist = _rows_dot(a, r) - b  # signed distance of r from each line
+    foot = b[:, None] * a
+    half = jnp.sqrt(jnp.clip(1.0 - b * b, 0.0))[:, None] * t
+    i, j = np.triu_indices(M, 1)
+    det = _cross(a[i], a[j])
+    nonpar = jnp.abs(det) > 4 * jnp.finfo(a.dtype).eps
+    det = jnp.where(nonpar, det, 1.0)
+    corner = jnp.stack(
+        [b[i] * a[j, 1] - b[j] * a[i, 1], b[j] * a[i, 0] - b[i] * a[j, 0]], axis=-1
+    ) / det[:, None]
+    c0 = r / jnp.maximum(1.0, jnp.linalg.norm(r))
+    cands = jnp.concatenate([c0[None], r - dist[:, None] * a, foot + half, foot - half, corner])
+    valid = jnp.concatenate([jnp.ones(1 + 3 * M, bool), nonpar])
+    ok = (
+        valid
+        & (jnp.sum(cands * cands, axis=1) <= 1.0 + 2 * tol / (1.0 + jnp.linalg.norm(r)))
+        & (_max_rows(cands, a, b) <= tol)
+    )
+
+    def on_line(c, k):  # |c - r|^2 for c on line k, by Pythagoras
+        return dist[k] ** 2 + jnp.sum(t[k] * (c - r), axis=-1) ** 2
+
+    ends = jnp.concatenate([foot + half, foot - half])
+    score = jnp.concatenate(
+        [
+            jnp.sum((c0 - r) ** 2)[None],
+            dist**2,
+            on_line(ends, np.tile(np.arange(M), 2)),
+            jnp.maximum(on_line(corner, i), on_line(corner, j)),
+        ]
+    )
+    score = jnp.where(ok, score, jnp.inf).at[0].set(jnp.where(ok[0], -1.0, jnp.inf))
+    x = cands[jnp.argmin(score)]
+    return x / jnp.maximum(1.0, jnp.linalg.norm(x)), jnp.any(ok)
+
+
+def _least_violation_disk(a, b):
+    """Exact minimiser of t(x) = max_i (a_i x - b_i) over the unit disk.
+
+    t is convex and piecewise linear, so its minimum over the disk is either
+    its unconstrained minimum, if that lies in the disk, or on the circle. On
+    the circle the candidates are x = -a_i (one piece active) and the points
+    where two pieces are equal. The unconstrained minimum is an LP whose dual,
+    max -b.lam over {lam >= 0, sum lam = 1, sum lam_i a_i = 0}, has its
+    vertices at triples (i, j, k) whose normals hold the origin in their
+    convex hull, where lam is the barycentric coordinate of the origin. For
+    each pair (i, j) the best third row k gives a level t_ij, and the primal
+    point is where rows i and j both equal t_ij. Every candidate is scored by
+    t itself, so the value returned is attained by the point returned. Cost
+    O(M^3) multiply-adds, memory O(M^2).
+
+    Args:
+        a: (M, 2) unit rows, M >= 1. b: (M,) offsets.
+
+    Returns:
+        x: (2,) minimiser, |x| <= 1. t: () its value.
+    """
+    M = a.shape[0]
+    eps = jnp.finfo(a.dtype).eps
+    cands, valid = [-a], [jnp.ones(M, bool)]
+    if M >= 2:
+        i, j = np.triu_indices(M, 1)
+        # Circle points where rows i and j are equal: (a_i - a_j) x = b_i - b_j.
+        d, e = a[i] - a[j], b[i] - b[j]
+        nd = jnp.linalg.norm(d, axis=1)
+        okd = nd > 16 * eps
+        nd = jnp.where(okd, nd, 1.0)
+        n, c = d / nd[:, None], e / nd
+        half = jnp.sqrt(jnp.clip(1.0 - c * c, 0.0))[:, None] * _perp(n)
+        hit = okd & (jnp.abs(c) <= 1.0)
+        cands += [c[:, None] * n + half, c[:, None] * n - half]
+        valid += [hit, hit]
+    if M >= 3:
+        # Dual triples, reduced over the third row k for each pair (i, j).
+        X = _cross(a[:, None, :], a[None, :, :])  # X[p, q] = a_p x a_q
+        xi, xj, cij = X[i], X[j], X[i, j]  # (P, M), (P, M), (P,)
+        D = xj - xi + cij[:, None]  # = a_j x a_k + a_k x a_i + a_i x a_j
+        sD = jnp.sign(D)
+        lam_ok = (jnp.abs(D) > 16 * eps) & (
+            jnp.minimum(jnp.minimum(xj * sD, -xi * sD), cij[:, None] * sD) >= -1e3 * eps * jnp.abs(D)
+        )
+        num = xj * b[i][:, None] - xi * b[j][:, None] + cij[:, None] * b[None, :]
+        level = jnp.max(jnp.where(lam_ok, -num / jnp.where(lam_ok, D, 1.0), -jnp.inf), axis=1)
+        okt = (jnp.abs(cij) > 16 * eps) & (level > -jnp.inf)
+        bi, bj = b[i] + level, b[j] + level
+        det = jnp.where(okt, cij, 1.0)
+        ai, aj = a[i], a[j]
+        pt = jnp.stack([bi * aj[:, 1] - bj * ai[:, 1], bj * ai[:, 0] - bi * aj[:, 0]], -1)
+        cands.append(jnp.where(okt[:, None], pt / det[:, None], 0.0))
+        valid.append(okt)
+    cands, valid = jnp.concatenate(cands), jnp.concatenate(valid)
+    inside = jnp.sum(cands * cands, axis=1) <= 1.0 + 16 * eps
+    val = jnp.where(valid & inside, _max_rows(cands, a, b), jnp.inf)
+    k = jnp.argmin(val)
+    x = cands[k]
+    return x / jnp.maximum(1.0, jnp.linalg.norm(x)), val[k]
+
+
+def _solve_disk(r, a, b, tol):
+    """Eq. (12) in unit-disk coordinates, m = 2: exact, or least-violating."""
+    x, found = _project_disk(r, a, b, tol)
+    if a.shape[0] == 0:
+        return x
+    y, t = _least_violation_disk(a, b)
+    x_rel, found_rel = _project_disk(r, a, b + jnp.maximum(t, 0.0), tol)
+    return jnp.where(found, x, jnp.where(found_rel, x_rel, y))
+
+
+# ----------------------------------------------------------------------------
+# General m: two-phase log-barrier Newton method, fixed iteration count.
+# ----------------------------------------------------------------------------
+
+
+def _barrier_newton(z, obj, C, d, m, mus, n_ls):
+    """Minimise obj(z) / mu - sum log(d - C z) - log(1 - |z[:m]|^2) along ``mus``.
+
+    One damped Newton step per entry of ``mus``. The step length is the
+    largest of ``n_ls`` halvings of 0.99 times the largest strictly feasible
+    step (capped at 1) at which the directional derivative is still <= 0, so
+    the barrier function never increases. The test uses the derivative, not
+    function values, because near the optimum float32 cannot resolve the
+    decrease in value.
+
+    Args:
+        z: (n,) strictly feasible start. obj: z -> (grad (n,), hess (n, n)).
+        C: (K, n), d: (K,) linear rows C z <= d. m: the ball acts on z[:m].
+        mus: (S,) barrier weights.
+
+    Returns:
+        z: (n,) final iterate. dec: () final Newton decrement squared.
+    """
+    n = z.shape[0]
+    ball = jnp.arange(n) < m
+
+    def grad_hess(z, mu):
+        g, H = obj(z)
+        s = d - C @ z
+        x = jnp.where(ball, z, 0.0)
+        w = 1.0 - jnp.sum(x * x)
+        ok = jnp.all(s > 0) & (w > 0)
+        s = jnp.where(s > 0, s, 1.0)
+        w = jnp.where(w > 0, w, 1.0)
+        grad = g / mu + C.T @ (1.0 / s) + 2.0 * x / w
+        hess = (
+            H / mu
+            + (C.T / (s * s)) @ C
+            + jnp.diag(jnp.where(ball, 2.0 / w, 0.0))
+            + 4.0 * jnp.outer(x, x) / (w * w)
+        )
+        return grad, hess, ok, s, x, w
+
+    def step(z, mu):
+        grad, hess, _, s, x, w = grad_hess(z, mu)
+        dz = -jnp.linalg.solve(hess, grad)
+        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
+        ds = -C @ dz
+        neg = ds < 0
+        a_rows = jnp.min(jnp.where(neg, s / -jnp.where(neg, ds, -1.0), jnp.inf), initial=jnp.inf)
+        dx = jnp.where(ball, dz, 0.0)
+        xd, dd = jnp.dot(x, dx), jnp.dot(dx, dx)
+        den = xd + jnp.sqrt(xd * xd + dd * w)
+        a_ball = jnp.where(den > 0, w / jnp.where(den > 0, den, 1.0), jnp.inf)
+        a0 = jnp.minimum(1.0, 0.99 * jnp.minimum(a_rows, a_ball))
+        alphas = a0 * 0.5 ** jnp.arange(n_ls, dtype=z.dtype)
+
+        def slope(al):
+            g, _, ok, *_ = grad_hess(z + al * dz, mu)
+            return jnp.where(ok, jnp.dot(g, dz), jnp.inf)
+
+        descending = jax.vmap(slope)(alphas) <= 0
+        k = jnp.where(jnp.any(descending), jnp.argmax(descending), n_ls - 1)
+        return z + alphas[k] * dz, -jnp.dot(grad, dz)
+
+    z, decs = jax.lax.scan(step, z, mus)
+    return z, decs[-1]
+
+
+def _solve_ball(r, a, b, tol, outer, newton, mu_final, n_ls):
+    """Eq. (12) in unit-ball coordinates for any m, by a two-phase barrier.
+
+    Phase 1 minimises t over {a x - t <= b, |x| <= 1} (least violation t1).
+    Phase 2 minimises |x - r|^2 over {a x <= b + sigma, |x| <= 1}, started at
+    the phase-1 point, where sigma = 0 if t1 < -tol/4 and t1 + tol/4 otherwise
+    (so that the start is strictly inside). A dummy row keeps M >= 1.
+
+    Returns:
+        x: (m,). converged: () bool. steps: () int.
+    """
+    m = r.shape[0]
+    dt = r.dtype
+    a = jnp.concatenate([a, jnp.eye(1, m, dtype=dt)])
+    b = jnp.concatenate([b, jnp.full(1, _B_HI, dt)])
+    mus = jnp.concatenate(
+        [jnp.repeat(jnp.geomspace(1.0, mu_final, outer), newton), jnp.full(newton, mu_final)]
+    ).astype(dt)
+
+    def lin(z):
+        return jnp.zeros_like(z).at[-1].set(1.0), jnp.zeros((z.shape[0],) * 2, dt)
+
+    z0 = jnp.concatenate([jnp.zeros(m, dt), (jnp.max(-b) + 1.0)[None]])
+    C1 = jnp.concatenate([a, -jnp.ones((a.shape[0], 1), dt)], axis=1)
+    z1, dec1 = _barrier_newton(z0, lin, C1, b, m, mus, n_ls)
+    x1, t1 = z1[:m], z1[m]
+
+    scale = 1.0 + jnp.linalg.norm(r)
+
+    def quad(x):
+        return 2.0 * (x - r) / scale, 2.0 * jnp.eye(m, dtype=dt) / scale
+
+    sigma = jnp.where(t1 < -0.25 * tol, 0.0, t1 + 0.25 * tol)
+    # Phase 1 ends close to the ball's boundary; shrinking towards the origin
+    # by half the smallest row slack keeps the rows strictly feasible and
+    # gives the ball a comparable slack, so phase 2 does not crawl.
+    theta = jnp.clip(0.5 * jnp.min(b + sigma - a @ x1), 0.0, 0.5)
+    x2, dec2 = _barrier_newton((1.0 - theta) * x1, quad, a, b + sigma, m, mus, n_ls)
+    converged = (dec1 <= 1.0) & (dec2 <= 1.0) & jnp.all(jnp.isfinite(x2))
+    x2 = jnp.where(jnp.isfinite(x2), x2, 0.0)
+    return x2 / jnp.maximum(1.0, jnp.linalg.norm(x2)), converged, 2 * mus.shape[0]
+
+
+# ----------------------------------------------------------------------------
+# Public API.
+# ----------------------------------------------------------------------------
+
+
+def _report(u, r, a, b, h, zero, R, feas_tol, converged, steps):
+    """Assemble a QPSolution for u in original units (a, b normalised, unclipped)."""
+    res = a @ u - b
+    v_rows = jnp.max(jnp.where(zero, -jnp.inf, res), initial=-jnp.inf)
+    v_zero = jnp.max(jnp.where(zero, -h, -jnp.inf), initial=-jnp.inf)
+    violation = jnp.maximum(0.0, jnp.maximum(v_rows, v_zero))
+    tol = feas_tol * (R + jnp.linalg.norm(r))
+    feasible = (v_rows <= tol) & jnp.all(jnp.where(zero, h >= 0, True))
+    active = ~zero & (res >= jnp.maximum(v_rows, 0.0) - tol)
+    return QPSolution(
+        u=u,
+        feasible=feasible,
+        violation=violation.astype(u.dtype),
+        converged=jnp.asarray(converged),
+        active=active,
+        iterations=jnp.asarray(steps, jnp.int32),
+    )
+
+
+def solve(
+    u_ref: Float[ArrayLike, " m"],
+    G: Float[ArrayLike, "M m"],
+    h: Float[ArrayLike, " M"],
+    u_max: Float[ArrayLike, ""],
+    *,
+    method: str = "auto",
+    feas_tol: float | None = None,
+    zero_row_tol: float | None = None,
+    outer: int | None = None,
+    newton: int = 4,
+    mu_final: float | None = None,
+    line_search: int = 12,
+) -> QPSolution:
+    """Solve Eq. (12) of MATH.md: min |u - u_ref|^2 s.t. G u <= h, |u| <= u_max.
+
+    Pure JAX; jit it (keyword options are static Python values) and vmap it over
+    all four arguments. ``M`` may be 0 (``G`` of shape (0, m)).
+
+    Args:
+        u_ref: (m,) target input (``u_g`` in Eq. (12)).
+        G: (M, m) constraint rows (Eq. (11), one per obstacle).
+        h: (M,) right-hand sides.
+        u_max: () ball radius (negative is treated as 0).
+        method: "auto" (exact enumeration if m == 2, barrier otherwise),
+            "exact" (m == 2 only) or "barrier".
+        feas_tol: relative feasibility tolerance; rows may be violated by
+            ``feas_tol * (u_max + |u_ref|)``. Default 64 machine epsilons.
+        zero_row_tol: rows with max |G_ij| <= this are zero rows. Default
+            sqrt of the dtype's smallest normal number.
+        outer, newton, mu_final, line_search: barrier schedule (``outer``
+            barrier weights from 1 to ``mu_final``, ``newton`` steps each, per
+            phase; ``line_search`` halvings per step). Defaults by dtype.
+
+    Returns:
+        QPSolution with ``u`` of shape (m,); see the module docstring for the
+        meaning of ``feasible``, ``violation`` and the infeasible case.
+    """
+    dt = _float_dtype(u_ref, G, h, u_max)
+    r = jnp.asarray(u_ref, dt)
+    G = jnp.asarray(G, dt)
+    h = jnp.asarray(h, dt)
+    m = r.shape[0]
+    if G.ndim != 2 or G.shape[1] != m or h.shape != G.shape[:1]:
+        raise ValueError(f"shapes u_ref {r.shape}, G {G.shape}, h {h.shape} do not match")
+    fi = jnp.finfo(dt)
+    eps = float(fi.eps)
+    feas_tol = 64 * eps if feas_tol is None else feas_tol
+    zero_row_tol = float(np.sqrt(fi.tiny)) if zero_row_tol is None else zero_row_tol
+    if method == "auto":
+        method = "exact" if m == 2 else "barrier"
+    if method == "exact" and m != 2:
+        raise ValueError("method='exact' needs m == 2")
+
+    R = jnp.maximum(jnp.asarray(u_max, dt), 0.0)
+    big = R > zero_row_tol
+    Rs = jnp.where(big, R, 1.0)
+    a, b, zero = _normalise_rows(G, h, zero_row_tol)
+    e1 = jnp.eye(1, m, dtype=dt)
+    a_in = jnp.where(zero[:, None], e1, a)
+    b_in = jnp.where(zero, _B_HI, jnp.clip(b / Rs, _B_LO, _B_HI))
+    r_in = r / Rs
+    tol = 0.25 * feas_tol * (1.0 + jnp.linalg.norm(r_in))
+
+    if method == "exact":
+        x = _solve_disk(r_in, a_in, b_in, tol)
+        converged, steps = True, 0
+    elif method == "barrier":
+        f32 = dt == jnp.float32
+        outer = (10 if f32 else 16) if outer is None else outer
+        mu_final = (1e-7 if f32 else 1e-13) if mu_final is None else mu_final
+        x, converged, steps = _solve_ball(r_in, a_in, b_in, tol, outer, newton, mu_final, line_search)
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    u = jnp.where(big, Rs * x, 0.0)
+    return _report(u, r, a, b, h, zero, R, feas_tol, converged, steps)
+
+
+# ----------------------------------------------------------------------------
+# PIQP cross-check (NumPy, CPU, not jittable).
+# ----------------------------------------------------------------------------
+
+
+def polygon_rows(u_max: float, n_poly: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (n_poly, 2) and offsets (n_poly,) of the regular n_poly-gon inscribed
+    in the circle of radius u_max (vertices on the circle). Its inradius is
+    ``u_max cos(pi / n_poly)``."""
+    theta = 2 * np.pi * (np.arange(n_poly) + 0.5) / n_poly
+    return np.stack([np.cos(theta), np.sin(theta)], 1), np.full(
+        n_poly, u_max * np.cos(np.pi / n_poly)
+    )
+
+
+def _piqp_qp(P, c, Gq, hq, eps):
+    import piqp
+
+    solver = piqp.DenseSolver()
+    solver.settings.verbose = False
+    solver.settings.eps_abs = eps
+    solver.settings.eps_rel = eps
+    solver.setup(P=np.asfortranarray(P), c=c, G=np.asfortranarray(Gq), h_u=hq)
+    status = solver.solve()
+    return status, np.array(solver.result.x)
+
+
+def solve_piqp(u_ref, G, h, u_max, n_poly: int = 64, eps: float = 1e-9) -> QPSolution:
+    """Eq. (12) through PIQP's dense solver, with the ball |u| <= u_max replaced
+    by the inscribed regular ``n_poly``-gon (see ``polygon_rows``). m = 2 only.
+
+    Same conventions as ``solve`` (normalised rows, zero rows, least-violating
+    answer when infeasible, computed as a phase-1 LP then a relaxed QP), in
+    float64 NumPy. Not jittable; one problem per call.
+
+    Args:
+        u_ref: (2,). G: (M, 2). h: (M,). u_max: scalar.
+
+    Returns:
+        QPSolution of NumPy values (``converged`` is PIQP's status).
+    """
+    import piqp
+
+    r = np.asarray(u_ref, np.float64)
+    G = np.asarray(G, np.float64).reshape(-1, r.size)
+    h = np.asarray(h, np.float64).reshape(-1)
+    if r.size != 2:
+        raise ValueError("solve_piqp handles m == 2 only")
+    R = max(float(u_max), 0.0)
+    scale = np.max(np.abs(G), axis=1, initial=0.0)
+    zero = scale <= np.sqrt(np.finfo(np.float64).tiny)
+    s = np.where(zero, 1.0, scale)
+    Gs, hs = G / s[:, None], h / s
+    n = np.where(zero, 1.0, np.linalg.norm(Gs, axis=1))
+    a, b = Gs / n[:, None], hs / n
+    Pa, Pb = polygon_rows(R, n_poly)
+    an, bn = a[~zero], b[~zero]
+    Gq = np.concatenate([an, Pa])
+    status, u = _piqp_qp(2 * np.eye(2), -2 * r, Gq, np.concatenate([bn, Pb]), eps)
+    solved = status == piqp.PIQP_SOLVED
+    if not solved:
+        # Phase 1: min t s.t. a u - t <= b, polygon; then project onto b + t*.
+        Gt = np.block([[an, -np.ones((len(an), 1))], [Pa, np.zeros((n_poly, 1))]])
+        P1 = np.diag([1e-9, 1e-9, 0.0])
+        st1, z = _piqp_qp(P1, np.array([0.0, 0.0, 1.0]), Gt, np.concatenate([bn, Pb]), eps)
+        t = z[2]
+        status, u = _piqp_qp(
+            2 * np.eye(2), -2 * r, Gq, np.concatenate([bn + t + 1e-7 * (1 + R), Pb]), eps
+        )
+        if status != piqp.PIQP_SOLVED:
+            u = z[:2]
+        solved = st1 == piqp.PIQP_SOLVED
+    res = a @ u - b
+    v_rows = np.max(np.where(zero, -np.inf, res), initial=-np.inf)
+    v_zero = np.max(np.where(zero, -h, -np.inf), initial=-np.inf)
+    tol = 1e-6 * (R + np.linalg.norm(r))
+    return QPSolution(
+        u=u,
+        feasible=np.bool_((v_rows <= tol) and np.all(h[zero] >= 0)),
+        violation=np.float64(max(0.0, v_rows, v_zero)),
+        converged=np.bool_(solved),
+        active=~zero & (res >= max(v_rows, 0.0) - tol),
+        iterations=np.int32(0),
+    )
