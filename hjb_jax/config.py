@@ -64,6 +64,7 @@ class ModelConfig:
     spacing: float = 0.5  # GP base-point grid spacing
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
     lengthscale: float = 0.75
+    jitter: float = 1e-2  # GP Gram-matrix jitter s2: keeps (K + s2 I)^{-1} small enough for float32
     width: int = 64  # MLP
     depth: int = 2
 
@@ -84,9 +85,15 @@ class TrainerConfig:
     actor_iters: int = 8
     n_positivity: int = 2000
     max_contacts: int = 2000
+    # polish: after a first-order run, one maximal-subsolution solve in the heads
+    polish: bool = False
+    polish_n_envs: int = 800
+    polish_n_steps: int = 50
     # first-order rules
     lr: float = 1e-3
     lr_end: float = 1e-4
+    w_residual: float = 1.0
+    w_actor_residual: float = 0.0
     w_contact: float = 10.0
     w_subsolution: float = 0.0
     w_positivity: float = 0.0
@@ -207,21 +214,20 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"model.type must be gp or mlp (got {m.type!r})")
     _positive("model.spacing", m.spacing)
     _positive("model.lengthscale", m.lengthscale)
+    _positive("model.jitter", m.jitter)
     _nonneg("model.base_margin", m.base_margin)
     _int_at_least("model.width", m.width, 1)
     _int_at_least("model.depth", m.depth, 1)
     t = cfg.trainer
     if t.rule not in ("maximal_subsolution", "adam", "sgd"):
         raise ConfigError(f"trainer.rule must be maximal_subsolution, adam or sgd (got {t.rule!r})")
-    if t.rule == "maximal_subsolution" and m.type != "gp":
-        raise ConfigError("trainer.rule=maximal_subsolution needs model=gp (it is a QP in the GP "
-                          "means); use trainer=mlp with model=mlp")
-    for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts"):
+    for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts",
+              "polish_n_envs", "polish_n_steps"):
         _int_at_least(f"trainer.{k}", getattr(t, k), 1)
     _int_at_least("trainer.actor_iters", t.actor_iters, 0)
     for k in ("lr", "lr_end"):
         _positive(f"trainer.{k}", getattr(t, k))
-    for k in ("ridge", "w_contact", "w_subsolution", "w_positivity", "push_start", "push_end"):
+    for k in ("ridge", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity", "push_start", "push_end"):
         _nonneg(f"trainer.{k}", getattr(t, k))
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
@@ -269,11 +275,20 @@ def build_model(cfg: TrainConfig, key=None):
     m = cfg.model
     if m.type == "gp":
         base = disc_base_points(cfg.env.domain_radius + m.base_margin, m.spacing)
-        return GPModel(base, m.lengthscale)
+        return GPModel(base, m.lengthscale, jitter=m.jitter)
     key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
     q = float(cfg.cost.q)
     scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0
     return MLPModel(key, m.width, m.depth, input_scale=cfg.env.domain_radius, value_scale=scale)
+
+
+def build_polish_rule(cfg: TrainConfig):
+    """The maximal-subsolution rule (used as the default GP rule and as the polish step)."""
+    from hjb_jax.updates import maximal_subsolution
+
+    t = cfg.trainer
+    return maximal_subsolution(reg=t.ridge, qp_iters=t.qp_iters, actor_iters=t.actor_iters,
+                               n_positivity=t.n_positivity, max_contacts=t.max_contacts)
 
 
 def build_rule(cfg: TrainConfig):
@@ -293,7 +308,7 @@ def build_rule(cfg: TrainConfig):
     def weights(epoch):
         frac = jnp.clip(epoch / E, 0.0, 1.0)
         push = t.push_start * (t.push_end / t.push_start) ** frac if t.push_start > 0 else 0.0
-        return LossWeights(residual=1.0, contact=t.w_contact, subsolution=t.w_subsolution,
+        return LossWeights(residual=t.w_residual, actor_residual=t.w_actor_residual, contact=t.w_contact, subsolution=t.w_subsolution,
                            positivity=t.w_positivity, push=push)
 
     return first_order(tx, weights)

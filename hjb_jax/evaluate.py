@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -37,27 +38,32 @@ def rollout_cost(model, env_params: envlib.EnvParams, key, n_starts: int, horizo
                  discount):
     """Discounted closed-loop cost of the greedy policy ``u*`` from random starts.
 
-    Episodes run for ``horizon`` steps of ``env_params.dt`` or until contact
-    (the disc limit is lifted so that a policy heading outward pays for it).
+    Episodes run for ``horizon`` steps of ``env_params.dt`` (through ``env.step``,
+    so the last step ends at the contact event) or until contact. The input bound
+    and the disc limit are lifted: the certificate is about the unconstrained
+    value, and a policy heading outward must pay for it.
 
     Returns:
         ``(starts (n, 2), J (n,))``.
     """
-    p = env_params
-    starts = jax.vmap(envlib.sample_state, (None, 0))(p, jax.random.split(key, n_starts))
-    free = jnp.inf
+    p = eqx.tree_at(lambda q: (q.u_bound, q.domain_radius), env_params,
+                    (jnp.float32(1e6), jnp.float32(jnp.inf)))
+    starts = jax.vmap(envlib.sample_state, (None, 0))(env_params, jax.random.split(key, n_starts))
 
-    def body(carry, k):
+    def body(carry, t):
         x, J, alive = carry
         u = model.policy(x)
         u = jnp.where(jnp.isfinite(u), u, 0.0)
-        c = p.cost(x, u)
-        x_next = jax.vmap(p.dynamics.integrate, (0, 0, None))(x, u, p.dt)
-        t = k * p.dt
-        J = J + jnp.where(alive, jnp.exp(-discount * t) * c * p.dt, 0.0)
-        alive = alive & (p.shape.sdf(x_next) > 0) & (jnp.linalg.norm(x_next, axis=-1) < free)
-        return (x_next, J, alive), None
+        st = envlib.EnvState(x=x, t=jnp.zeros(n_starts, jnp.int32), key=jax.random.split(key, n_starts))
+        nxt, tr = jax.vmap(envlib.step, (None, 0, 0))(p, st, u)
+        speed = jnp.linalg.norm(tr.xdot, axis=-1)
+        h = jnp.where(tr.terminated, jnp.linalg.norm(nxt.x - x, axis=-1) / jnp.maximum(speed, 1e-12),
+                      p.dt)
+        J = J + jnp.where(alive, jnp.exp(-discount * t) * tr.cost * h, 0.0)
+        alive = alive & ~tr.terminated
+        return (nxt.x, J, alive), None
 
     init = (starts, jnp.zeros(n_starts), jnp.ones(n_starts, bool))
-    (x, J, alive), _ = jax.lax.scan(body, init, jnp.arange(horizon, dtype=jnp.float32))
+    ts = jnp.arange(horizon, dtype=jnp.float32) * p.dt
+    (x, J, alive), _ = jax.lax.scan(body, init, ts)
     return starts, J

@@ -26,13 +26,13 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 __all__ = [
     "AbstractShape",
     "Circle",
-    "Rectangle",
     "Polygon",
+    "Rectangle",
     "Shape",
     "make_shape",
     "random_polygon",
-    "shape_to_dict",
     "shape_from_dict",
+    "shape_to_dict",
 ]
 
 _OUTLINE_SIDES = 128
@@ -42,7 +42,7 @@ def _float(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=jnp.result_type(float))
 
 
-def _safe_norm(v: Float[Array, "... 2"]) -> Float[Array, "..."]:
+def _safe_norm(v: Float[Array, "... 2"]) -> Float[Array, " ..."]:
     """|v| with a finite (zero) gradient at v = 0."""
     sq = jnp.sum(v * v, axis=-1)
     pos = sq > 0
@@ -60,7 +60,7 @@ class AbstractShape(eqx.Module):
     """Common interface. Subclasses implement ``sdf``, ``closest_point``,
     ``_boundary_normal``, ``bounding_radius``, ``boundary_points`` and ``outline``."""
 
-    def sdf(self, x: Float[ArrayLike, "... 2"]) -> Float[Array, "..."]:
+    def sdf(self, x: Float[ArrayLike, "... 2"]) -> Float[Array, " ..."]:
         raise NotImplementedError
 
     def closest_point(self, x: Float[ArrayLike, "... 2"]) -> Float[Array, "... 2"]:
@@ -80,11 +80,11 @@ class AbstractShape(eqx.Module):
     def outline(self) -> np.ndarray:
         raise NotImplementedError
 
-    def distance(self, x: Float[ArrayLike, "... 2"]) -> Float[Array, "..."]:
+    def distance(self, x: Float[ArrayLike, "... 2"]) -> Float[Array, " ..."]:
         """Euclidean distance to the set: ``max(sdf, 0)``; shape ``(...,)``."""
         return jnp.maximum(self.sdf(x), 0.0)
 
-    def contains(self, x: Float[ArrayLike, "... 2"]) -> Bool[Array, "..."]:
+    def contains(self, x: Float[ArrayLike, "... 2"]) -> Bool[Array, " ..."]:
         """``sdf(x) <= 0`` (the boundary belongs to the set); shape ``(...,)``."""
         return self.sdf(x) <= 0.0
 
@@ -135,7 +135,7 @@ class Circle(AbstractShape):
 class Rectangle(AbstractShape):
     """Axis-aligned rectangle centred at the origin; stores half extents."""
 
-    half_extents: Float[Array, "2"]
+    half_extents: Float[Array, " 2"]
 
     def __init__(self, width: Float[ArrayLike, ""], height: Float[ArrayLike, ""]):
         self.half_extents = 0.5 * jnp.stack([_float(width), _float(height)], axis=-1)
@@ -380,9 +380,6 @@ def _check_vertices(value: Any) -> np.ndarray:
         raise ValueError("element.vertices has zero area (all vertices coincide)")
     eps = 1e-9 * scale
     w = np.roll(v, -1, axis=0)
-    area = 0.5 * float(np.sum(v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]))
-    if abs(area) <= 1e-9 * scale * scale:
-        raise ValueError(f"element.vertices has zero area (got signed area {area})")
     edge_len = np.linalg.norm(w - v, axis=1)
     for i in range(k):
         if edge_len[i] <= eps:
@@ -390,20 +387,25 @@ def _check_vertices(value: Any) -> np.ndarray:
                 f"element.vertices has a zero-length edge (edge {i}: vertices {i} and "
                 f"{(i + 1) % k} coincide)"
             )
+    # Non-adjacent edges must not touch (before the area test: a symmetric
+    # bow-tie has zero signed area but is better reported as self-intersecting).
     for i in range(k):
-        for j in range(i + 1, k):
-            a1, b1, a2, b2 = v[i], w[i], v[j], w[j]
-            adjacent = j == i + 1 or (i == 0 and j == k - 1)
-            if adjacent:
-                # Adjacent edges share one vertex; they intersect elsewhere only if
-                # they are collinear and fold back onto each other.
-                shared, o1, o2 = (b1, a1, b2) if j == i + 1 else (a1, b1, a2)
-                e1, e2 = o1 - shared, o2 - shared
-                cross = float(e1[0] * e2[1] - e1[1] * e2[0])
-                if abs(cross) <= 1e-9 * scale * scale and float(np.dot(e1, e2)) > 0:
-                    raise ValueError(f"element.vertices self-intersect (edges {i} and {j})")
-            elif _segments_intersect(a1, b1, a2, b2, eps):
+        for j in range(i + 2, k):
+            if i == 0 and j == k - 1:
+                continue
+            if _segments_intersect(v[i], w[i], v[j], w[j], eps):
                 raise ValueError(f"element.vertices self-intersect (edges {i} and {j})")
+    area = 0.5 * float(np.sum(v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]))
+    if abs(area) <= 1e-9 * scale * scale:
+        raise ValueError(f"element.vertices has zero area (got signed area {area})")
+    # Adjacent edges share one vertex; they meet elsewhere only if they are
+    # collinear and fold back onto each other.
+    for i in range(k):
+        j = (i + 1) % k
+        e1, e2 = v[i] - v[j], w[j] - v[j]
+        cross = float(e1[0] * e2[1] - e1[1] * e2[0])
+        if abs(cross) <= 1e-9 * scale * scale and float(np.dot(e1, e2)) > 0:
+            raise ValueError(f"element.vertices self-intersect (edges {min(i, j)} and {max(i, j)})")
     return v
 
 
@@ -424,7 +426,9 @@ def make_shape(
     Not jittable (it inspects values); the returned shape is.
     """
     if kind not in _KINDS:
-        raise ValueError(f"element.kind must be one of {', '.join(map(repr, _KINDS))} (got {kind!r})")
+        raise ValueError(
+            f"element.kind must be one of {', '.join(map(repr, _KINDS))} (got {kind!r})"
+        )
     given = {"width": width, "height": height, "radius": radius, "vertices": vertices}
     for name, value in given.items():
         needed = name in _FIELDS[kind]

@@ -29,7 +29,10 @@ class LossWeights(eqx.Module):
     """Weights of the loss terms (traced: they may be annealed by a schedule).
 
     Attributes:
-        residual: Eq. (6) residual.
+        residual: Eq. (6) residual (gradients reach critic and actor).
+        actor_residual: Eq. (6) residual with the critic held fixed
+            (``stop_gradient``): fits ``u*`` to the current ``V`` without pulling
+            ``V`` toward the other a.e. solutions.
         contact: ``1/2 V(x_contact)^2`` on terminated transitions.
         subsolution: ``1/2 relu(-A_critic)^2`` (hinge on the subsolution condition).
         positivity: ``1/2 relu(-V)^2``.
@@ -37,6 +40,7 @@ class LossWeights(eqx.Module):
     """
 
     residual: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1.0)
+    actor_residual: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
     contact: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=10.0)
     subsolution: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
     positivity: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
@@ -72,6 +76,7 @@ def loss_terms(model, tr: Transition, cost: Cost, discount) -> dict[str, Array]:
     v_contact = model.value(tr.x_next)
     return {
         "residual": 0.5 * jnp.mean((adv.actor - adv.critic) ** 2),
+        "actor_residual": 0.5 * jnp.mean((adv.actor - jax.lax.stop_gradient(adv.critic)) ** 2),
         "contact": 0.5 * _masked_mean(v_contact**2, tr.terminated),
         "subsolution": 0.5 * jnp.mean(jax.nn.relu(-adv.critic) ** 2),
         "positivity": 0.5 * jnp.mean(jax.nn.relu(-adv.value) ** 2),

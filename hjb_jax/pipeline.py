@@ -60,6 +60,14 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     t = cfg.trainer
     model, hist = train(env_params, model, rule, task, epochs=t.epochs, n_envs=t.n_envs,
                         n_steps=t.n_steps, seed=cfg.seed, chunk=t.chunk, progress=cfg.progress)
+    if t.polish:
+        model, h2 = train(env_params, model, C.build_polish_rule(cfg), task, epochs=1,
+                          n_envs=t.polish_n_envs, n_steps=t.polish_n_steps, seed=cfg.seed + 1,
+                          progress=False)
+        hist["train_seconds"] += h2["train_seconds"]
+        hist["env_steps"] += h2["env_steps"]
+        for k in ("qp_converged", "qp_gap"):
+            hist[k] = h2[k]
     jax.block_until_ready(model)
     prim = Primitive(model=model, shape=shape, velocity=env_params.dynamics.velocity,
                      cost=env_params.cost, discount=jnp.float32(cfg.discount),

@@ -81,8 +81,8 @@ def model_spec(model) -> dict[str, Any]:
     if isinstance(model, GPModel):
         return {"type": "gp", "n_base": int(model.n_base), "lengthscale": float(model.lengthscale)}
     if isinstance(model, MLPModel):
-        return {"type": "mlp", "width": int(model.critic.width_size),
-                "depth": int(model.critic.depth), "input_scale": float(model.input_scale),
+        return {"type": "mlp", "width": int(model.width),
+                "depth": int(model.depth), "input_scale": float(model.input_scale),
                 "value_scale": float(model.value_scale)}
     raise TypeError(f"unknown model type {type(model).__name__}")
 

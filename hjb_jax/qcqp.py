@@ -19,19 +19,23 @@ Conventions shared by both solvers:
   iff ``h_i >= 0`` and no ``u`` can change that.
 * ``violation`` is ``max(0, max_i (a_i u - b_i), max_{zero rows} -h_i)``.
 * ``feasible`` is True iff every non-zero row holds within
-  ``feas_tol * (u_max + |u_ref|)`` and every zero row has ``h_i >= 0``.
+  ``feas_tol * (u_max + min(|u_ref|, 1e3 u_max))`` and every zero row has
+  ``h_i >= 0``.
 * When the non-zero rows cannot all hold inside the ball, the returned ``u`` is
   a *least-violating* input: it minimises the largest normalised violation
   ``t(u) = max_i (a_i u - b_i)`` over the non-zero rows and ``|u| <= u_max``, and
   among those minimisers it is the one closest to ``u_ref`` (computed as the
-  projection onto the rows relaxed by ``t* + tol``). Zero rows do not enter
-  that choice, since no ``u`` changes them. The result never holds NaN, and
-  ``|u| <= u_max`` up to rounding.
+  projection onto the rows relaxed by ``t*``, within the feasibility
+  tolerance). Zero rows do not enter that choice, since no ``u`` changes them.
+  The result never holds NaN, and ``|u| <= u_max`` up to rounding.
+
+Cost of the exact path: O(M^2) candidate points, each checked against M rows,
+plus an O(M^3) least-violation pass (computed always: under ``vmap`` a branch
+costs as much as both), i.e. O(M^3) multiply-adds and O(M^2) memory.
 """
 
 from __future__ import annotations
 
-import itertools
 from typing import NamedTuple
 
 import jax
@@ -41,8 +45,12 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 # Offsets b_i / u_max are clipped to this range inside the solvers. A row with
 # b_i > u_max holds everywhere in the ball, so the upper clip changes nothing;
-# the lower clip only caps violations of rows missed by more than 1e6 u_max.
-_B_LO, _B_HI = -1e6, 3.0
+# the lower clip only caps, for the choice of a least-violating u, violations
+# of rows missed by more than 1e3 u_max (the reported violation is not capped).
+_B_LO, _B_HI = -1e3, 3.0
+# Tolerances grow with |u_ref| / u_max (rounding in the barrier's polish), up
+# to this cap.
+_R_CAP = 1e3
 
 
 class QPSolution(NamedTuple):
@@ -52,10 +60,15 @@ class QPSolution(NamedTuple):
         u: (m,) the returned input.
         feasible: () bool, see the module docstring.
         violation: () max normalised violation of ``u`` (>= 0).
-        converged: () bool; always True for the exact ``m = 2`` path, the
-            barrier's final Newton decrement test otherwise.
-        active: (M,) bool, rows within tolerance of ``max(0, worst violation)``.
-        iterations: () int32, Newton steps taken (0 for the exact path).
+        converged: () bool. Always True for the exact ``m = 2`` path (no
+            iteration). For the barrier path, True iff the polished point
+            passed the KKT certificate (feasible, multipliers >= 0), i.e. it
+            is optimal to working precision; False means ``u`` is the raw
+            barrier iterate, typically within ~1e-3 relative.
+        active: (M,) bool, non-zero rows whose normalised residual is within
+            tolerance of ``max(0, worst violation)``.
+        iterations: () int32, Newton steps run (fixed by the schedule; 0 for
+            the exact path).
     """
 
     u: Float[Array, " m"]
@@ -71,22 +84,54 @@ def _float_dtype(*xs):
     return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
 
 
+def _norm(v):
+    """Euclidean norm of a vector that cannot overflow (scaled by max |v_i|)."""
+    peak = jnp.max(jnp.abs(v))
+    safe = jnp.where(peak > 0, peak, 1.0)
+    return jnp.where(peak > 0, peak * jnp.sqrt(jnp.sum((v / safe) ** 2)), 0.0)
+
+
+def _tol_scale(r):
+    """1 + min(|r|, _R_CAP): the scale of tolerances for a target r (unit ball)."""
+    return 1.0 + jnp.minimum(_norm(r), _R_CAP)
+
+
 def _cross(p, q):
     return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
+
+def _dot(p, q):
+    """Sum over a trailing axis of length 2, written out (XLA reduces short
+    trailing axes slowly on CPU)."""
+    return p[..., 0] * q[..., 0] + p[..., 1] * q[..., 1]
 
 
 def _perp(p):
     return jnp.stack([-p[..., 1], p[..., 0]], axis=-1)
 
 
-def _max_rows(points, a, b):
-    """max_i (a_i p - b_i) for each point; points (K, m), a (M, m), b (M,) -> (K,).
+def _fold_rows(f, M, init):
+    """max(init, f(0), ..., f(M - 1)) for f: k -> array, M static.
 
-    Written as broadcast multiply-adds (not a matmul) so that XLA fuses it with
-    the reduction; under vmap a batched tiny matmul is far slower on CPU.
+    Rows are folded one at a time with elementwise maxima, in a fori_loop
+    unrolled by 8. On CPU under vmap this is several times faster than a
+    max-reduction over a trailing axis of length M, which XLA vectorises
+    poorly; the loop also keeps XLA from fusing, and so recomputing once per
+    row, the producers of the points.
     """
-    res = sum(points[:, None, k] * a[None, :, k] for k in range(a.shape[1])) - b
-    return jnp.max(res, axis=-1, initial=-jnp.inf)
+    if M == 0:
+        return init
+    return jax.lax.fori_loop(0, M, lambda k, out: jnp.maximum(out, f(k)), init, unroll=min(8, M))
+
+
+def _max_rows(points, a, b):
+    """max_i (a_i p - b_i) for each point; points (K, m), a (M, m), b (M,) -> (K,)."""
+    cols = [points[:, c] for c in range(points.shape[1])]
+
+    def row(k):
+        return sum(a[k, c] * cols[c] for c in range(len(cols))) - b[k]
+
+    return _fold_rows(row, a.shape[0], jnp.full(points.shape[:1], -jnp.inf, points.dtype))
 
 
 def _rows_dot(a, x):
@@ -109,22 +154,38 @@ def _normalise_rows(G, h, zero_row_tol):
 # ----------------------------------------------------------------------------
 
 
+def _pairs(x):
+    """Each unordered pair of rows once, without gathers.
+
+    x (M, ...) -> (x_i, x_j), each (S * M, ...) with S = M // 2, where pair
+    (s, i) is (x[i], x[(i + s + 1) % M]). For even M the pairs at the last
+    shift appear twice, which is harmless. Rolls are slices; under vmap on CPU
+    XLA's gather is an order of magnitude slower.
+    """
+    M, S = x.shape[0], x.shape[0] // 2
+    xj = jnp.stack([jnp.roll(x, -(s + 1), axis=0) for s in range(S)])
+    xi = jnp.broadcast_to(x, xj.shape)
+    return xi.reshape(S * M, *x.shape[1:]), xj.reshape(S * M, *x.shape[1:])
+
+
 def _project_disk(r, a, b, tol):
     """Exact projection of r onto {a x <= b} ∩ {|x| <= 1} in the plane.
 
     The optimum lies in the relative interior of a face of the feasible set:
     the interior (r itself), an arc (r / |r|), a straight edge (projection onto
     one line) or a vertex (two lines meet, or a line meets the circle). All
-    those points are candidates (1 + 3M + M(M-1)/2 of them); the answer is the
-    feasible candidate nearest to r.
+    those points are candidates (about 1 + 3M + M^2 / 2 of them); the answer is
+    the feasible candidate nearest to r.
 
     Nearness is scored robustly. |c - r|^2 cannot tell apart two points of one
     line closer than sqrt(eps |c - r|) (each is off the line by rounding, which
     enters the objective at first order, while their separation enters at
-    second order). So a point c of line i is scored by Pythagoras,
-    d_i^2 + (t_i.(c - r))^2 with d_i = a_i r - b_i and t_i the line's
-    direction, and a vertex of lines i and j by the larger of its two scores;
-    and r / max(1, |r|) wins outright whenever it is feasible.
+    second order). So a point c of line i is scored in the line's own frame,
+    from its coordinate s = t_i.c along the line (t_i the line's direction)
+    and constants of the line only; a vertex of lines i and j gets the larger
+    of its two scores; and r / max(1, |r|) wins outright whenever it is
+    feasible. The projection onto line i is formed as b_i a_i + (t_i.r) t_i,
+    so no candidate near the disk carries rounding of order eps |r|.
 
     Args:
         r: (2,) target. a: (M, 2) unit rows. b: (M,) offsets. tol: () slack
@@ -133,41 +194,47 @@ def _project_disk(r, a, b, tol):
     Returns:
         x: (2,) with |x| <= 1. found: () bool, some candidate was feasible.
     """
-    M = a.shape[0]
     t = _perp(a)
-    dist = _rows_dot(a, r) - b  # signed distance of r from each line
+    ar, tr = _rows_dot(a, r), _rows_dot(t, r)  # r in each line's frame
     foot = b[:, None] * a
     half = jnp.sqrt(jnp.clip(1.0 - b * b, 0.0))[:, None] * t
-    i, j = np.triu_indices(M, 1)
-    det = _cross(a[i], a[j])
-    nonpar = jnp.abs(det) > 4 * jnp.finfo(a.dtype).eps
-    det = jnp.where(nonpar, det, 1.0)
-    corner = jnp.stack(
-        [b[i] * a[j, 1] - b[j] * a[i, 1], b[j] * a[i, 0] - b[i] * a[j, 0]], axis=-1
-    ) / det[:, None]
-    c0 = r / jnp.maximum(1.0, jnp.linalg.norm(r))
-    cands = jnp.concatenate([c0[None], r - dist[:, None] * a, foot + half, foot - half, corner])
-    valid = jnp.concatenate([jnp.ones(1 + 3 * M, bool), nonpar])
+    nr = _norm(r)
+    c0 = r / jnp.maximum(1.0, nr)
+
+    # Scores are |c - r|^2 - |r|^2 (no overflow for large r). For c = b_i a_i
+    # + s t_i on line i this is K_i + s (s - 2 tr_i), K_i = b_i (b_i - 2 ar_i).
+    K = b * (b - 2.0 * ar)
+
+    def on_line(c, t, tr, K):
+        s_ = _dot(t, c)
+        return K + s_ * (s_ - 2.0 * tr)
+
+    cands = [c0[None], foot + tr[:, None] * t, foot + half, foot - half]
+    scores = [
+        jnp.full(1, -jnp.inf, r.dtype),  # feasible c0 is optimal
+        K - tr * tr,
+        on_line(foot + half, t, tr, K),
+        on_line(foot - half, t, tr, K),
+    ]
+    valid = [jnp.ones(1 + 3 * a.shape[0], bool)]
+    if a.shape[0] >= 2:
+        (ai, aj), (bi, bj) = _pairs(a), _pairs(b)
+        (ti, tj), (tri, trj), (Ki, Kj) = _pairs(t), _pairs(tr), _pairs(K)
+        det = _cross(ai, aj)
+        nonpar = jnp.abs(det) > 4 * jnp.finfo(a.dtype).eps
+        det = jnp.where(nonpar, det, 1.0)
+        corner = jnp.stack([bi * aj[:, 1] - bj * ai[:, 1], bj * ai[:, 0] - bi * aj[:, 0]], -1)
+        corner = corner / det[:, None]
+        cands.append(corner)
+        scores.append(jnp.maximum(on_line(corner, ti, tri, Ki), on_line(corner, tj, trj, Kj)))
+        valid.append(nonpar)
+    cands, score, valid = (jnp.concatenate(x) for x in (cands, scores, valid))
     ok = (
         valid
-        & (jnp.sum(cands * cands, axis=1) <= 1.0 + 2 * tol / (1.0 + jnp.linalg.norm(r)))
+        & (_dot(cands, cands) <= 1.0 + 2 * tol / _tol_scale(r))
         & (_max_rows(cands, a, b) <= tol)
     )
-
-    def on_line(c, k):  # |c - r|^2 for c on line k, by Pythagoras
-        return dist[k] ** 2 + jnp.sum(t[k] * (c - r), axis=-1) ** 2
-
-    ends = jnp.concatenate([foot + half, foot - half])
-    score = jnp.concatenate(
-        [
-            jnp.sum((c0 - r) ** 2)[None],
-            dist**2,
-            on_line(ends, np.tile(np.arange(M), 2)),
-            jnp.maximum(on_line(corner, i), on_line(corner, j)),
-        ]
-    )
-    score = jnp.where(ok, score, jnp.inf).at[0].set(jnp.where(ok[0], -1.0, jnp.inf))
-    x = cands[jnp.argmin(score)]
+    x = cands[jnp.argmin(jnp.where(ok, score, jnp.inf))]
     return x / jnp.maximum(1.0, jnp.linalg.norm(x)), jnp.any(ok)
 
 
@@ -196,10 +263,10 @@ def _least_violation_disk(a, b):
     eps = jnp.finfo(a.dtype).eps
     cands, valid = [-a], [jnp.ones(M, bool)]
     if M >= 2:
-        i, j = np.triu_indices(M, 1)
+        (ai, aj), (bi, bj) = _pairs(a), _pairs(b)
         # Circle points where rows i and j are equal: (a_i - a_j) x = b_i - b_j.
-        d, e = a[i] - a[j], b[i] - b[j]
-        nd = jnp.linalg.norm(d, axis=1)
+        d, e = ai - aj, bi - bj
+        nd = jnp.sqrt(_dot(d, d))
         okd = nd > 16 * eps
         nd = jnp.where(okd, nd, 1.0)
         n, c = d / nd[:, None], e / nd
@@ -208,25 +275,28 @@ def _least_violation_disk(a, b):
         cands += [c[:, None] * n + half, c[:, None] * n - half]
         valid += [hit, hit]
     if M >= 3:
-        # Dual triples, reduced over the third row k for each pair (i, j).
-        X = _cross(a[:, None, :], a[None, :, :])  # X[p, q] = a_p x a_q
-        xi, xj, cij = X[i], X[j], X[i, j]  # (P, M), (P, M), (P,)
-        D = xj - xi + cij[:, None]  # = a_j x a_k + a_k x a_i + a_i x a_j
-        sD = jnp.sign(D)
-        lam_ok = (jnp.abs(D) > 16 * eps) & (
-            jnp.minimum(jnp.minimum(xj * sD, -xi * sD), cij[:, None] * sD) >= -1e3 * eps * jnp.abs(D)
-        )
-        num = xj * b[i][:, None] - xi * b[j][:, None] + cij[:, None] * b[None, :]
-        level = jnp.max(jnp.where(lam_ok, -num / jnp.where(lam_ok, D, 1.0), -jnp.inf), axis=1)
+        # Dual triples, folded over the third row k for each pair (i, j).
+        cij = _cross(ai, aj)
+
+        def level_k(k):
+            xik, xjk = _cross(ai, a[k]), _cross(aj, a[k])
+            D = xjk - xik + cij  # = a_j x a_k + a_k x a_i + a_i x a_j
+            sD = jnp.sign(D)
+            ok = (jnp.abs(D) > 16 * eps) & (
+                jnp.minimum(jnp.minimum(xjk * sD, -xik * sD), cij * sD) >= -1e3 * eps * jnp.abs(D)
+            )
+            num = xjk * bi - xik * bj + cij * b[k]
+            return jnp.where(ok, -num / jnp.where(ok, D, 1.0), -jnp.inf)
+
+        level = _fold_rows(level_k, M, jnp.full(cij.shape, -jnp.inf, a.dtype))
         okt = (jnp.abs(cij) > 16 * eps) & (level > -jnp.inf)
-        bi, bj = b[i] + level, b[j] + level
+        li, lj = bi + level, bj + level
         det = jnp.where(okt, cij, 1.0)
-        ai, aj = a[i], a[j]
-        pt = jnp.stack([bi * aj[:, 1] - bj * ai[:, 1], bj * ai[:, 0] - bi * aj[:, 0]], -1)
+        pt = jnp.stack([li * aj[:, 1] - lj * ai[:, 1], lj * ai[:, 0] - li * aj[:, 0]], -1)
         cands.append(jnp.where(okt[:, None], pt / det[:, None], 0.0))
         valid.append(okt)
     cands, valid = jnp.concatenate(cands), jnp.concatenate(valid)
-    inside = jnp.sum(cands * cands, axis=1) <= 1.0 + 16 * eps
+    inside = _dot(cands, cands) <= 1.0 + 16 * eps
     val = jnp.where(valid & inside, _max_rows(cands, a, b), jnp.inf)
     k = jnp.argmin(val)
     x = cands[k]
@@ -235,12 +305,14 @@ def _least_violation_disk(a, b):
 
 def _solve_disk(r, a, b, tol):
     """Eq. (12) in unit-disk coordinates, m = 2: exact, or least-violating."""
-    x, found = _project_disk(r, a, b, tol)
     if a.shape[0] == 0:
-        return x
+        return _project_disk(r, a, b, tol)[0]
     y, t = _least_violation_disk(a, b)
-    x_rel, found_rel = _project_disk(r, a, b + jnp.maximum(t, 0.0), tol)
-    return jnp.where(found, x, jnp.where(found_rel, x_rel, y))
+    # Both projections (original and relaxed rows) in one vmapped call.
+    xs, found = jax.vmap(_project_disk, (None, None, 0, None))(
+        r, a, jnp.stack([b, b + jnp.maximum(t, 0.0)]), tol
+    )
+    return jnp.where(found[0], xs[0], jnp.where(found[1], xs[1], y))
 
 
 # ----------------------------------------------------------------------------
@@ -268,13 +340,15 @@ def _barrier_newton(z, obj, C, d, m, mus, n_ls):
     """
     n = z.shape[0]
     ball = jnp.arange(n) < m
+    floor = 2 * jnp.finfo(z.dtype).eps
 
     def grad_hess(z, mu):
         g, H = obj(z)
         s = d - C @ z
         x = jnp.where(ball, z, 0.0)
         w = 1.0 - jnp.sum(x * x)
-        ok = jnp.all(s > 0) & (w > 0)
+        # Slacks within a few ulps of 0 are not trusted as positive.
+        ok = jnp.all(s > floor * (1.0 + jnp.abs(d))) & (w > floor)
         s = jnp.where(s > 0, s, 1.0)
         w = jnp.where(w > 0, w, 1.0)
         grad = g / mu + C.T @ (1.0 / s) + 2.0 * x / w
@@ -302,11 +376,15 @@ def _barrier_newton(z, obj, C, d, m, mus, n_ls):
 
         def slope(al):
             g, _, ok, *_ = grad_hess(z + al * dz, mu)
-            return jnp.where(ok, jnp.dot(g, dz), jnp.inf)
+            return jnp.dot(g, dz), ok
 
-        descending = jax.vmap(slope)(alphas) <= 0
-        k = jnp.where(jnp.any(descending), jnp.argmax(descending), n_ls - 1)
-        return z + alphas[k] * dz, -jnp.dot(grad, dz)
+        slopes, feas = jax.vmap(slope)(alphas)
+        good = feas & (slopes <= 0)
+        # The largest descending step; else the smallest feasible one; else stay.
+        al = jnp.where(
+            jnp.any(good), alphas[jnp.argmax(good)], jnp.where(feas[-1], alphas[-1], 0.0)
+        )
+        return z + al * dz, -jnp.dot(grad, dz)
 
     z, decs = jax.lax.scan(step, z, mus)
     return z, decs[-1]
@@ -317,11 +395,14 @@ def _solve_ball(r, a, b, tol, outer, newton, mu_final, n_ls):
 
     Phase 1 minimises t over {a x - t <= b, |x| <= 1} (least violation t1).
     Phase 2 minimises |x - r|^2 over {a x <= b + sigma, |x| <= 1}, started at
-    the phase-1 point, where sigma = 0 if t1 < -tol/4 and t1 + tol/4 otherwise
+    the phase-1 point, where sigma = 0 if t1 < -tol/4 and t1 + tol otherwise
     (so that the start is strictly inside). A dummy row keeps M >= 1.
 
+    The result is then polished and certified (see ``_polish``).
+
     Returns:
-        x: (m,). converged: () bool. steps: () int.
+        x: (m,) with |x| <= 1. converged: () bool, KKT-certified. steps: int,
+        Newton steps run.
     """
     m = r.shape[0]
     dt = r.dtype
@@ -336,23 +417,77 @@ def _solve_ball(r, a, b, tol, outer, newton, mu_final, n_ls):
 
     z0 = jnp.concatenate([jnp.zeros(m, dt), (jnp.max(-b) + 1.0)[None]])
     C1 = jnp.concatenate([a, -jnp.ones((a.shape[0], 1), dt)], axis=1)
-    z1, dec1 = _barrier_newton(z0, lin, C1, b, m, mus, n_ls)
+    z1, _ = _barrier_newton(z0, lin, C1, b, m, mus, n_ls)
     x1, t1 = z1[:m], z1[m]
 
-    scale = 1.0 + jnp.linalg.norm(r)
+    scale = _tol_scale(r)
 
     def quad(x):
         return 2.0 * (x - r) / scale, 2.0 * jnp.eye(m, dtype=dt) / scale
 
-    sigma = jnp.where(t1 < -0.25 * tol, 0.0, t1 + 0.25 * tol)
+    sigma = jnp.where(t1 < -0.25 * tol, 0.0, t1 + tol)
     # Phase 1 ends close to the ball's boundary; shrinking towards the origin
     # by half the smallest row slack keeps the rows strictly feasible and
     # gives the ball a comparable slack, so phase 2 does not crawl.
     theta = jnp.clip(0.5 * jnp.min(b + sigma - a @ x1), 0.0, 0.5)
-    x2, dec2 = _barrier_newton((1.0 - theta) * x1, quad, a, b + sigma, m, mus, n_ls)
-    converged = (dec1 <= 1.0) & (dec2 <= 1.0) & jnp.all(jnp.isfinite(x2))
+    x2, _ = _barrier_newton((1.0 - theta) * x1, quad, a, b + sigma, m, mus, n_ls)
     x2 = jnp.where(jnp.isfinite(x2), x2, 0.0)
-    return x2 / jnp.maximum(1.0, jnp.linalg.norm(x2)), converged, 2 * mus.shape[0]
+    x2 = x2 / jnp.maximum(1.0, jnp.linalg.norm(x2))
+    xp, certified = _polish(r, a, b + sigma, x2, tol)
+    return jnp.where(certified, xp, x2), certified, 2 * mus.shape[0]
+
+
+def _polish(r, a, b, x, tol, taus=(1e-5, 1e-4, 1e-3, 1e-2)):
+    """Active-set polish of a barrier point, certified by the KKT conditions.
+
+    In float32 the barrier stalls a little inside the boundary (slacks cannot
+    shrink below a few ulps), which leaves errors near 1e-4. For each guess
+    S = {i : slack_i <= tau} this computes the exact projection of r onto
+    {a_S x = b_S} and onto {a_S x = b_S, |x| = 1} (closed form, through the
+    pseudo-inverse of a_S), and accepts the first that is feasible and has
+    multipliers >= 0 in r - x = a_S^T nu + kappa x, which makes it optimal.
+
+    Args:
+        r: (m,), a: (M, m), b: (M,), x: (m,) barrier point, tol: ().
+
+    Returns:
+        x: (m,) polished point (x itself if none certified). ok: () bool.
+    """
+    slack = b - a @ x
+
+    def candidates(tau):
+        S = slack <= tau
+        As = jnp.where(S[:, None], a, 0.0)
+        bs = jnp.where(S, b, 0.0)
+        P = jnp.linalg.pinv(As)  # (m, M)
+        x0 = P @ bs
+        y = (r - x0) - P @ (As @ (r - x0))  # r - x0 projected onto null(a_S)
+        ny = jnp.linalg.norm(y)
+        rho = jnp.sqrt(jnp.clip(1.0 - jnp.dot(x0, x0), 0.0))
+        x_ball = x0 + rho * y / jnp.where(ny > 0, ny, 1.0)
+        return jnp.stack([x0 + y, x_ball]), jnp.stack([As, As])
+
+    pts, As = jax.vmap(candidates)(jnp.asarray(taus, r.dtype))
+    pts, As = pts.reshape(-1, r.shape[0]), As.reshape(-1, *a.shape)
+    on_ball = jnp.tile(jnp.array([False, True]), len(taus))
+
+    def certify(xc, As, on_ball):
+        K = jnp.concatenate([As.T, jnp.where(on_ball, xc, 0.0)[:, None]], axis=1)
+        coef = jnp.linalg.pinv(K) @ (r - xc)
+        rel = tol / _tol_scale(r)
+        nx2 = jnp.dot(xc, xc)
+        ball_ok = jnp.where(on_ball, jnp.abs(nx2 - 1.0) <= 4 * rel, nx2 <= 1.0 + rel)
+        return (
+            ball_ok
+            & (jnp.linalg.norm(K @ coef - (r - xc)) <= 4 * tol)
+            & jnp.all(coef >= -4 * tol)
+            & (jnp.max(a @ xc - b) <= tol)
+            & jnp.all(jnp.isfinite(xc))
+        )
+
+    oks = jax.vmap(certify)(pts, As, on_ball)
+    xp = pts[jnp.argmax(oks)]
+    return xp / jnp.maximum(1.0, jnp.linalg.norm(xp)), jnp.any(oks)
 
 
 # ----------------------------------------------------------------------------
@@ -366,7 +501,7 @@ def _report(u, r, a, b, h, zero, R, feas_tol, converged, steps):
     v_rows = jnp.max(jnp.where(zero, -jnp.inf, res), initial=-jnp.inf)
     v_zero = jnp.max(jnp.where(zero, -h, -jnp.inf), initial=-jnp.inf)
     violation = jnp.maximum(0.0, jnp.maximum(v_rows, v_zero))
-    tol = feas_tol * (R + jnp.linalg.norm(r))
+    tol = feas_tol * R * _tol_scale(r / jnp.where(R > 0, R, 1.0))
     feasible = (v_rows <= tol) & jnp.all(jnp.where(zero, h >= 0, True))
     active = ~zero & (res >= jnp.maximum(v_rows, 0.0) - tol)
     return QPSolution(
@@ -396,7 +531,10 @@ def solve(
     """Solve Eq. (12) of MATH.md: min |u - u_ref|^2 s.t. G u <= h, |u| <= u_max.
 
     Pure JAX; jit it (keyword options are static Python values) and vmap it over
-    all four arguments. ``M`` may be 0 (``G`` of shape (0, m)).
+    all four arguments. ``M`` may be 0 (``G`` of shape (0, m)). Computes in
+    the inputs' floating dtype. For m == 2 the answer is exact (candidate
+    enumeration, see ``_project_disk``); otherwise a fixed-length barrier
+    method with a KKT-certified polish (``converged``).
 
     Args:
         u_ref: (m,) target input (``u_g`` in Eq. (12)).
@@ -406,7 +544,8 @@ def solve(
         method: "auto" (exact enumeration if m == 2, barrier otherwise),
             "exact" (m == 2 only) or "barrier".
         feas_tol: relative feasibility tolerance; rows may be violated by
-            ``feas_tol * (u_max + |u_ref|)``. Default 64 machine epsilons.
+            ``feas_tol * (u_max + min(|u_ref|, 1e3 u_max))``. Default 64
+            machine epsilons.
         zero_row_tol: rows with max |G_ij| <= this are zero rows. Default
             sqrt of the dtype's smallest normal number.
         outer, newton, mu_final, line_search: barrier schedule (``outer``
@@ -441,7 +580,7 @@ def solve(
     a_in = jnp.where(zero[:, None], e1, a)
     b_in = jnp.where(zero, _B_HI, jnp.clip(b / Rs, _B_LO, _B_HI))
     r_in = r / Rs
-    tol = 0.25 * feas_tol * (1.0 + jnp.linalg.norm(r_in))
+    tol = 0.25 * feas_tol * _tol_scale(r_in)
 
     if method == "exact":
         x = _solve_disk(r_in, a_in, b_in, tol)
@@ -450,7 +589,9 @@ def solve(
         f32 = dt == jnp.float32
         outer = (10 if f32 else 16) if outer is None else outer
         mu_final = (1e-7 if f32 else 1e-13) if mu_final is None else mu_final
-        x, converged, steps = _solve_ball(r_in, a_in, b_in, tol, outer, newton, mu_final, line_search)
+        x, converged, steps = _solve_ball(
+            r_in, a_in, b_in, tol, outer, newton, mu_final, line_search
+        )
     else:
         raise ValueError(f"unknown method {method!r}")
     u = jnp.where(big, Rs * x, 0.0)

@@ -34,15 +34,16 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from hjb_jax.geometry import Circle, Polygon, Rectangle, Shape
 
 __all__ = [
-    "exact_static",
-    "exact_moving",
-    "semi_analytic",
     "GridSolution",
-    "grid_solve",
-    "reference",
     "evaluation_grid",
+    "exact_moving",
+    "exact_static",
+    "grid_solve",
     "metrics",
+    "reference",
+    "semi_analytic",
 ]
+
 
 def _f(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=jnp.result_type(float))
@@ -78,7 +79,10 @@ def _bisect_min(dfun: Callable[[Array], Array], lo: Array, hi: Array, iters: int
 
 
 def exact_static(
-    shape: Shape, q: Float[ArrayLike, ""], discount: Float[ArrayLike, ""], x: Float[ArrayLike, "N 2"]
+    shape: Shape,
+    q: Float[ArrayLike, ""],
+    discount: Float[ArrayLike, ""],
+    x: Float[ArrayLike, "N 2"],
 ) -> tuple[Float[Array, " N"], Float[Array, "N 2"]]:
     """Eq. (8) of MATH.md: ``V = sqrt(2q) d - lambda d^2 / 2`` for
     ``d <= sqrt(2q) / lambda``, ``V = q / lambda`` beyond (``lambda > 0``), and
@@ -164,7 +168,7 @@ def _gauge_argmin_circle(radius, x, v, s, n_angles=720, iters=40):
 
 def exact_moving(
     shape: Shape,
-    velocity: Float[ArrayLike, "2"],
+    velocity: Float[ArrayLike, " 2"],
     q: Float[ArrayLike, ""],
     x: Float[ArrayLike, "N 2"],
 ) -> tuple[Float[Array, " N"], Float[Array, "N 2"]]:
@@ -210,7 +214,7 @@ def _time_grid(m: int, g0: float = 1e-4) -> np.ndarray:
 
 def semi_analytic(
     shape: Shape,
-    velocity: Float[ArrayLike, "2"],
+    velocity: Float[ArrayLike, " 2"],
     q: Float[ArrayLike, ""],
     discount: Float[ArrayLike, ""],
     x: Float[ArrayLike, "N 2"],
@@ -252,12 +256,12 @@ def semi_analytic(
     is worse than ``U``: the minimiser lies in ``(0, T_max]``. For
     ``lambda > 0`` the ratio ``lambda U / q`` is capped at ``1 - 1e-6``, which
     changes ``V`` by at most ``1e-6 q / lambda``. Then ``n_times`` values in
-    ``(0, T_max]`` (log-spaced below about ``1e-4 T_max``, linear above) and a
-    refinement between the second neighbours of the best one: bisection on the sign
-    of ``df/dT`` (``jax.grad``), which, unlike golden-section search on ``f``,
-    is not limited to sqrt(eps) precision in float32.
-    ``f`` is not unimodal in general (non-convex shapes, drift), hence the
-    dense grid first.
+    ``(0, T_max]`` (spacing growing geometrically from about ``1e-6 T_max``
+    up to ``0.1 T_max``, uniform above; see ``_time_grid``) and a refinement
+    between the second neighbours of the best one: bisection on the sign of
+    ``df/dT`` (``jax.grad``), which, unlike golden-section search on ``f``,
+    is not limited to sqrt(eps) precision in float32. ``f`` is not unimodal
+    in general (non-convex shapes, drift), hence the dense grid first.
 
     Gradients: the minimiser ``T*`` is computed under ``stop_gradient``, so
     ``jax.grad`` of ``V`` is the partial derivative at fixed ``T*`` (the
@@ -316,13 +320,16 @@ def semi_analytic(
 
 
 class GridSolution(eqx.Module):
-    """A solved grid. ``values[i, j]`` and ``controls[i, j]`` live at node
-    ``(-extent + i h, -extent + j h)``, ``h = 2 extent / (n - 1)``.
+    """A solved grid (from :func:`grid_solve`). ``values[i, j]`` and
+    ``controls[i, j]`` live at node ``(-extent + i h, -extent + j h)``,
+    ``h = 2 extent / (n - 1)``.
 
-    ``controls`` is the argmin input of the last Bellman update (not a
-    finite-difference gradient): ``u = rho e + v`` for the best relative
-    velocity ``rho e``. ``converged`` says whether the sup-norm change fell
-    below the tolerance before ``max_iter``; ``residual`` is the last change.
+    ``controls`` is ``-grad V`` by central differences where that is reliable
+    and the argmin control of the Bellman update elsewhere (next to ``S``,
+    the outer edge and kinks of V); see ``grid_solve``. ``converged`` says
+    whether the sup-norm change of the last sweep fell below the tolerance
+    before ``max_iter``; ``residual`` is that change, ``iterations`` the
+    number of sweeps.
     """
 
     values: Float[Array, "n n"]
@@ -356,29 +363,32 @@ class GridSolution(eqx.Module):
         return jnp.where(self.shape.contains(x), 0.0, self._interp(self.values, x))
 
     def policy(self, x: Float[ArrayLike, "N 2"]) -> Float[Array, "N 2"]:
-        """Bilinear interpolation of the argmin control field, (N, 2) -> (N, 2)."""
+        """Bilinear interpolation of the control field, (N, 2) -> (N, 2); 0
+        inside the element."""
         return jnp.where(self.shape.contains(x)[:, None], 0.0, self._interp(self.controls, x))
 
 
-def _stencil(n: int, pad: int, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _stencil(n: int, pad: int, offsets: np.ndarray, dtype) -> tuple[Array, Array]:
     """Bilinear stencils for sampling an ``(n + 2 pad)^2`` edge-padded field at
     every node plus ``offsets[k]`` (in cells): flat indices ``(4, K, n, n)``
-    and weights ``(4, K, 1, 1)``."""
+    and weights ``(4, K, 1, 1)``. Built with jnp inside the jitted solver
+    (as NumPy constants they would bloat the program and its compile time)."""
     fl = np.floor(offsets)
     fr = offsets - fl
-    ii = np.arange(n)[None, :, None]
-    jj = np.arange(n)[None, None, :]
+    fl = jnp.asarray(fl, jnp.int32)
+    ii = jnp.arange(n, dtype=jnp.int32)[None, :, None]
+    jj = jnp.arange(n, dtype=jnp.int32)[None, None, :]
     m = n + 2 * pad
     idx, wts = [], []
     for a in (0, 1):
         for b in (0, 1):
-            row = pad + fl[:, 0, None, None].astype(int) + a + ii
-            col = pad + fl[:, 1, None, None].astype(int) + b + jj
-            idx.append((row * m + col).astype(np.int32))
+            row = pad + fl[:, 0, None, None] + a + ii
+            col = pad + fl[:, 1, None, None] + b + jj
+            idx.append(row * m + col)
             wx = fr[:, 0] if a else 1.0 - fr[:, 0]
             wy = fr[:, 1] if b else 1.0 - fr[:, 1]
             wts.append((wx * wy)[:, None, None])
-    return np.stack(idx), np.stack(wts)
+    return jnp.stack(idx), jnp.asarray(np.stack(wts), dtype)
 
 
 @partial(jax.jit, static_argnames=("n", "n_directions", "n_speeds", "step_cells", "max_iter"))
@@ -391,8 +401,7 @@ def _grid_solve(shape, v, q, lam, extent, tol, *, n, n_directions, n_speeds, ste
     theta = 2.0 * np.pi * np.arange(n_directions) / n_directions
     dirs_np = np.stack([np.cos(theta), np.sin(theta)], axis=-1)  # (K, 2)
     pad = int(np.ceil(step_cells)) + 1
-    idx_np, wts_np = _stencil(n, pad, step_cells * dirs_np)
-    idx, wts = jnp.asarray(idx_np), jnp.asarray(wts_np, dtype)
+    idx, wts = _stencil(n, pad, step_cells * dirs_np, dtype)
     dirs = jnp.asarray(dirs_np, dtype)
     length = step_cells * h  # physical length of one step
 
@@ -424,7 +433,7 @@ def _grid_solve(shape, v, q, lam, extent, tol, *, n, n_directions, n_speeds, ste
             step = jnp.maximum(shape.sdf(nodes + t[..., None] * e), 0.0)
             return jnp.minimum(t + step, 2.0 * length)
 
-        t = jax.lax.fori_loop(0, 48, body, jnp.zeros((n, n), dtype))
+        t = jax.lax.fori_loop(0, 24, body, jnp.zeros((n, n), dtype))
         hit = (t <= length) & (shape.sdf(nodes + t[..., None] * e) <= 1e-4 * h) & ~inside
         return t, hit
 
@@ -450,16 +459,54 @@ def _grid_solve(shape, v, q, lam, extent, tol, *, n, n_directions, n_speeds, ste
         best = jnp.min(step_costs(vals)[0], axis=(0, 1))
         return jnp.where(inside, 0.0, best)
 
-    def policy(vals):
-        """Argmin control u = rho e + v of the Bellman update, (n, n, 2)."""
+    def argmin_policy(vals):
+        """Control of the Bellman update, (n, n, 2): ``u = rho e + v`` with the
+        argmin direction refined by a parabola through the best costs of it
+        and its two neighbours (removing most of the 360/K-degree
+        quantisation), and the argmin speed of the best direction."""
         c, rho_star = step_costs(vals)
-        rho = jnp.concatenate([jnp.broadcast_to(speeds, (n_speeds, n_directions, n, n)), rho_star[None]])
+        rho = jnp.concatenate(
+            [jnp.broadcast_to(speeds, (n_speeds, n_directions, n, n)), rho_star[None]]
+        )
         rho = jnp.where(hit[None], hit_rho[None], rho)
-        flat_c = c.reshape(-1, n, n)
-        j = jnp.argmin(flat_c, axis=0)
-        rho_best = jnp.take_along_axis(rho.reshape(-1, n, n), j[None], axis=0)[0]
-        e_best = dirs[j % n_directions]
-        u = rho_best[..., None] * e_best + v
+        per_dir = jnp.min(c, axis=0)  # (K, n, n)
+        k = jnp.argmin(per_dir, axis=0)  # (n, n)
+        j = jnp.argmin(jnp.take_along_axis(c, k[None, None], axis=1)[:, 0], axis=0)
+        rho_best = jnp.take_along_axis(
+            jnp.take_along_axis(rho, k[None, None], axis=1)[:, 0], j[None], axis=0
+        )[0]
+        c0 = jnp.take_along_axis(per_dir, k[None], axis=0)[0]
+        cm = jnp.take_along_axis(per_dir, ((k - 1) % n_directions)[None], axis=0)[0]
+        cp = jnp.take_along_axis(per_dir, ((k + 1) % n_directions)[None], axis=0)[0]
+        curv = cm - 2.0 * c0 + cp
+        shift = jnp.where(curv > 0, 0.5 * (cm - cp) / jnp.where(curv > 0, curv, 1.0), 0.0)
+        ang = (k + jnp.clip(shift, -0.5, 0.5)) * (2.0 * np.pi / n_directions)
+        e_best = jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
+        return rho_best[..., None] * e_best + v
+
+    def policy(vals):
+        """``u* = -grad V`` (Eq. (5), g = R = I) by central differences, except
+        at nodes whose 3x3 neighbourhood touches S or the outer edge, and at
+        kinks of V (where the difference quotient averages the two sides and
+        so differs from the argmin control by more than 10 %): there the
+        argmin control is used. The argmin control is the best *constant*
+        input over a whole step; with discounting the optimal input grows
+        along the path, so it overestimates the speed by about lambda tau / 2,
+        while the difference quotient has no such bias."""
+        grad = jnp.stack(
+            [
+                (vals[2:, 1:-1] - vals[:-2, 1:-1]) / (2.0 * h),
+                (vals[1:-1, 2:] - vals[1:-1, :-2]) / (2.0 * h),
+            ],
+            axis=-1,
+        )
+        grad = jnp.pad(grad, ((1, 1), (1, 1), (0, 0)))
+        near = jax.lax.reduce_window(inside, False, jax.lax.bitwise_or, (3, 3), (1, 1), "SAME")
+        edge = jnp.zeros((n, n), bool).at[1:-1, 1:-1].set(True)
+        ua = argmin_policy(vals)
+        agree = _norm(-grad - ua) <= 0.1 * _norm(ua) + 1e-3 * s
+        use_grad = edge & ~near & agree
+        u = jnp.where(use_grad[..., None], -grad, ua)
         return jnp.where(inside[..., None], 0.0, u)
 
     # Start from a supersolution and iterate V <- min(V, T V): monotone decrease.
@@ -478,7 +525,9 @@ def _grid_solve(shape, v, q, lam, extent, tol, *, n, n_directions, n_speeds, ste
         new = jnp.minimum(vals, bellman(vals))
         return new, it + 1, jnp.max(jnp.abs(new - vals))
 
-    vals, it, delta = jax.lax.while_loop(cond, body, (v0, jnp.int32(0), jnp.asarray(jnp.inf, dtype)))
+    vals, it, delta = jax.lax.while_loop(
+        cond, body, (v0, jnp.int32(0), jnp.asarray(jnp.inf, dtype))
+    )
     return GridSolution(
         values=vals,
         controls=policy(vals),
@@ -492,7 +541,7 @@ def _grid_solve(shape, v, q, lam, extent, tol, *, n, n_directions, n_speeds, ste
 
 def grid_solve(
     shape: Shape,
-    velocity: Float[ArrayLike, "2"],
+    velocity: Float[ArrayLike, " 2"],
     q: Float[ArrayLike, ""],
     discount: Float[ArrayLike, ""],
     *,
@@ -500,11 +549,12 @@ def grid_solve(
     n: int = 161,
     n_directions: int = 64,
     n_speeds: int = 8,
-    step_cells: float = 1.0,
+    step_cells: float = 2.0,
     tol: float = 1e-6,
     max_iter: int | None = None,
 ) -> GridSolution:
-    """Semi-Lagrangian value iteration on the square ``[-extent, extent]^2``.
+    """Semi-Lagrangian value iteration on the square ``[-extent, extent]^2``
+    (``n x n`` nodes, spacing ``h = 2 extent / (n - 1)``).
 
     Scheme: at every node ``x`` outside ``S``,
 
@@ -512,27 +562,44 @@ def grid_solve(
 
     ``u = rho e + v`` (so the relative velocity is ``rho e``),
     ``tau = L / rho``, ``L = step_cells * h``, with ``V(x + L e)`` by bilinear
-    interpolation (a fixed four-point stencil per direction, because the
+    interpolation (one fixed four-point stencil per direction, because the
     displacement does not depend on the speed). Controls: ``n_directions``
     directions ``e`` times ``n_speeds`` relative speeds ``rho`` in
     ``[0.2 s, 1.2 s]``, ``s = sqrt(|v|^2 + 2q)``, plus the locally optimal
-    ``rho* = sqrt(|v|^2 + 2q - 2 lambda V(x + L e))`` (minimiser of the step
-    cost to first order in ``tau``); ``|u|`` then reaches ``|v| + 1.2 s``,
-    beyond the largest ``|u*| = |v| + s``. A step whose segment enters ``S``
-    (found once by sphere tracing the sdf) stops at the hit and costs only the
-    running cost up to it: ``V = 0`` is imposed on ``S`` itself, not just at
-    the nodes inside it. Values are clamped at the outer edge, which needs no
-    boundary condition because optimal paths run towards ``S``; keep the
-    evaluation region a few cells inside the grid.
+    ``rho* = sqrt(|v|^2 + 2q - 2 lambda V(x + L e))`` (the minimiser of the
+    step cost to first order in ``tau``); ``|u|`` then reaches
+    ``|v| + 1.2 s``, beyond the largest ``|u*| = |v| + s``. A step whose
+    segment enters ``S`` (found once by sphere tracing the sdf) stops at the
+    hit and costs only the running cost up to it, so ``V = 0`` is imposed on
+    ``S`` itself, not just at the nodes inside it. Values are clamped at the
+    outer edge; that needs no boundary condition because optimal paths run
+    towards ``S``, but keep the evaluation region a few cells inside the grid.
 
-    Starts from a supersolution (``q / lambda``, or a straight-path bound at
-    ``lambda = 0``) and iterates ``V <- min(V, T V)`` with ``lax.while_loop``
-    until the sup-norm change is below ``tol`` times that bound. Default
-    ``max_iter = 4 n / step_cells`` (information moves one step per sweep).
+    Iteration: start from a supersolution (``q / lambda``, the cost of never
+    arriving, or at ``lambda = 0`` the cost of a straight path longer than
+    any on the grid) and sweep ``V <- min(V, T V)`` (Jacobi, monotone
+    decreasing) in a ``lax.while_loop`` until the sup-norm change is below
+    ``tol`` times that bound. Information moves one step per sweep, hence the
+    default ``max_iter = 4 n / step_cells``.
 
-    Not a reproduction of any formula in this module: it only uses the
-    dynamics, the cost and the set ``S``. Measured in float32 on a 2-core CPU
-    with the defaults, see tests/test_reference.py for the figures asserted.
+    Policy field: ``u* = -grad V`` (Eq. (5) with ``g = R = I``) by central
+    differences, except next to ``S``, at the outer edge and at kinks of V
+    (where it differs from the argmin control by more than 10 %); there the
+    argmin control, with its direction refined by a parabola through the
+    neighbouring directions' costs. The argmin control alone is the best
+    *constant* input over a step and, with discounting, overestimates the
+    speed by about ``lambda tau / 2`` (the optimal input grows as
+    ``e^{lambda t}``), which the difference quotient avoids.
+
+    Independent of the formulas in this module: it uses only the dynamics,
+    the cost and the set ``S``. Its error is first order in ``h``. Measured
+    in float32 against the exact references on the evaluation grid
+    (``|x| <= 5``) with the defaults: V relative RMSE about 0.5 %, policy
+    cosine >= 0.998, policy relative error 1-3 %; a solve takes about 2 s
+    after a few seconds of compilation on a 2-core CPU (``n = 241`` roughly
+    halves the value error for about 4x the time). tests/test_reference.py
+    asserts these figures. Jitted; ``n``, ``n_directions``, ``n_speeds``,
+    ``step_cells`` and ``max_iter`` are static.
     """
     if max_iter is None:
         max_iter = int(np.ceil(4 * n / step_cells))
@@ -558,7 +625,7 @@ def grid_solve(
 
 def reference(
     shape: Shape,
-    velocity: Float[ArrayLike, "2"],
+    velocity: Float[ArrayLike, " 2"],
     q: float,
     discount: float,
     method: str = "auto",
@@ -572,7 +639,7 @@ def reference(
     with both drift and discount; a 1-D search per point, slower). Also
     accepts any of those names or ``"grid"`` (:func:`grid_solve` with
     ``grid_kwargs``, solved here once). ``velocity`` and ``discount`` must be
-    concrete for ``"auto"``. Not jittable itself; the returned callable is.
+    concrete for ``"auto"``. Not jittable itself; the returned callable is jitted.
     """
     v = np.asarray(velocity, dtype=float)
     if method == "auto":
@@ -585,16 +652,16 @@ def reference(
     if method == "exact_static":
         if np.any(v):
             raise ValueError(f"exact_static needs velocity == 0 (got {v.tolist()})")
-        return (lambda x: exact_static(shape, q, discount, x)), method
+        return jax.jit(lambda x: exact_static(shape, q, discount, x)), method
     if method == "exact_moving":
         if float(discount) != 0.0:
             raise ValueError(f"exact_moving needs discount == 0 (got {discount})")
-        return (lambda x: exact_moving(shape, v, q, x)), method
+        return jax.jit(lambda x: exact_moving(shape, v, q, x)), method
     if method == "semi_analytic":
-        return (lambda x: semi_analytic(shape, v, q, discount, x)), method
+        return jax.jit(lambda x: semi_analytic(shape, v, q, discount, x)), method
     if method == "grid":
         sol = grid_solve(shape, v, q, discount, **grid_kwargs)
-        return (lambda x: (sol.value(x), sol.policy(x))), method
+        return jax.jit(lambda x: (sol.value(x), sol.policy(x))), method
     raise ValueError(
         "method must be one of 'auto', 'exact_static', 'exact_moving', 'semi_analytic', "
         f"'grid' (got {method!r})"

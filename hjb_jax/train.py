@@ -85,7 +85,17 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     keys = jax.random.split(jax.random.PRNGKey(seed), epochs)
     c = _chunk_size(epochs, chunk)
     body = make_epoch(env_params, rule, task, n_envs, n_steps)
-    run_chunk = eqx.filter_jit(lambda s, ks: jax.lax.scan(body, s, ks))
+    # The scan carry holds arrays only (an MLP's activation function is a static leaf).
+    _, static = eqx.partition(state, eqx.is_array)
+
+    def scan_body(dyn, k):
+        new, info = body(eqx.combine(dyn, static), k)
+        return eqx.filter(new, eqx.is_array), info
+
+    @eqx.filter_jit
+    def run_chunk(s, ks):
+        dyn, info = jax.lax.scan(scan_body, eqx.filter(s, eqx.is_array), ks)
+        return eqx.combine(dyn, static), info
     start = int(state.epoch)
     if start % c:
         raise ValueError(f"resume epoch {start} is not a multiple of the chunk size {c}")

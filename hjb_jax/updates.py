@@ -61,6 +61,12 @@ def trainable(model):
     return eqx.tree_at(lambda m: (m.input_scale, m.value_scale), spec, (False, False))
 
 
+def heads_only(model):
+    """Filter spec of the linear heads (critic and actor)."""
+    spec = jax.tree.map(lambda _: False, model)
+    return eqx.tree_at(lambda m: (m.critic_head, m.actor_head), spec, (True, True))
+
+
 def first_order(tx: optax.GradientTransformation,
                 weights: Callable[[jax.Array], LossWeights]) -> UpdateRule:
     """Gradient steps of ``tx`` on the weighted HJB loss; ``weights(epoch)`` may anneal."""
@@ -109,7 +115,7 @@ def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 30
     Returns:
         ``(mu_v (n,) in the model's dtype, IPMResult)``.
     """
-    out_dtype = model.mu_v.dtype
+    out_dtype = model.critic_head.dtype
     with jax.enable_x64(True):
         f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
         model64, tr64 = jax.tree.map(f64, (model, tr))
@@ -119,8 +125,8 @@ def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 30
 
 
 def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts):
-    J = model.features(tr.x)
-    D = model.directional_features(tr.x, tr.xdot)
+    J = model.critic_features(tr.x)
+    D = model.critic_directional(tr.x, tr.xdot)
     A1 = -(D - task.discount * J)
     b1 = tr.cost
     # Contact rows: inactive padding (0 mu <= 1) where the transition did not terminate.
@@ -128,7 +134,7 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts):
     # ``0 mu <= 1`` fill the rest.
     idx = jnp.argsort(~tr.terminated, stable=True)[:max_contacts]
     term = tr.terminated[idx]
-    A2 = jnp.where(term[:, None], model.features(tr.x_next[idx]), 0.0)
+    A2 = jnp.where(term[:, None], model.critic_features(tr.x_next[idx]), 0.0)
     b2 = jnp.where(term, 0.0, 1.0)
     A3 = -J[:n_positivity]
     b3 = jnp.zeros(A3.shape[0], b1.dtype)
@@ -150,10 +156,10 @@ def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e
     """
     tr = jax.tree.map(lambda a: a[:max_points], tr)
     R = task.cost.R
-    J = model.features(tr.x)
-    V = J @ model.mu_v
-    gV = model.directional_features(tr.x, tr.xdot) @ model.mu_v
+    V = model.value(tr.x)
+    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
     a_critic = tr.cost + gV - task.discount * V
+    J = model.actor_features(tr.x)
     N, n = J.shape
 
     def resid(mu_u):
@@ -170,7 +176,7 @@ def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e
         step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), Jr.T @ r)
         return mu_u - step.reshape(n, 2)
 
-    mu_u = jax.lax.fori_loop(0, iters, body, model.mu_u)
+    mu_u = jax.lax.fori_loop(0, iters, body, model.actor_head)
     r, _ = resid(mu_u)
     return mu_u, jnp.sqrt(jnp.mean(r**2))
 
@@ -180,16 +186,16 @@ def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 30, actor_iters: int 
     """GP default rule: critic by the maximal-subsolution QP, actor by LM on Eq. (6)."""
 
     def init(model):
-        if not isinstance(model, GPModel):
-            raise TypeError("trainer.rule=maximal_subsolution needs model=gp (it is a QP in mu_V); "
-                            "use trainer=mlp_default for the MLP")
+        if not hasattr(model, "critic_features"):
+            raise TypeError(f"trainer.rule=maximal_subsolution needs a model linear in its heads "
+                            f"(GPModel, MLPModel), got {type(model).__name__}")
         return ()
 
     def update(model, state, tr, task, epoch):
         mu_v, res = critic_qp(model, tr, task, reg, qp_iters, n_positivity, max_contacts)
-        model = eqx.tree_at(lambda m: m.mu_v, model, mu_v)
+        model = model.with_heads(critic_head=mu_v)
         mu_u, r_rms = actor_lm(model, tr, task, actor_iters)
-        model = eqx.tree_at(lambda m: m.mu_u, model, mu_u)
+        model = model.with_heads(actor_head=mu_u)
         info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
                 "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
                 "qp_iterations": res.iterations}

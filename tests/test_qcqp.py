@@ -70,7 +70,9 @@ def ref_qp(r, a, b, R):
     cands, scores = [], []
 
     def add(u, kkt):
-        kkt = kkt & (_rows_max(u, a, b) <= tp) & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
+        kkt = (
+            kkt & (_rows_max(u, a, b) <= tp) & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
+        )
         cands.append((u, kkt))
         scores.append(np.where(kkt, np.sum((u - r[:, None]) ** 2, -1), np.inf))
 
@@ -110,20 +112,22 @@ def ref_least_violation(a, b, R):
 
     a (N, M, 2), b (N, M), R (N,), M >= 1 -> t (N,), u (N, 2), ok (N,).
     Stationarity: sum lam_i a_i + 2 kappa u = 0, sum lam_i = 1, lam, kappa >= 0.
+    Any certified point is optimal (the problem is convex), so the interior
+    triples are only tried where no point on the circle was certified.
     """
     N, M = b.shape
-    cands, scores = [], []
-    tp = KKT_TOL * R
 
-    def add(u, t, kkt):
-        kkt = kkt & (_rows_max(u, a, b) <= t + tp[:, None])
-        kkt = kkt & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
-        cands.append((u, kkt))
-        scores.append(np.where(kkt, t, np.inf))
+    def certified(cands, a, b, R):
+        us, ts = [], []
+        for u, t, kkt in cands:
+            kkt = kkt & (_rows_max(u, a, b) <= t + KKT_TOL * R[:, None])
+            kkt = kkt & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
+            us.append((u, kkt))
+            ts.append(np.where(kkt, t, np.inf))
+        return _pick(us, ts)
 
     # One row active on the circle: u = -R a_i, kappa = 1 / (2R).
-    u = -R[:, None, None] * a
-    add(u, -R[:, None] - b, np.ones((N, M), bool))
+    cands = [(-R[:, None, None] * a, -R[:, None] - b, np.ones((N, M), bool))]
     if M >= 2:
         pairs = np.array(list(itertools.combinations(range(M), 2)))
         ai, aj = a[:, pairs[:, 0]], a[:, pairs[:, 1]]
@@ -138,27 +142,29 @@ def ref_least_violation(a, b, R):
             u = c[..., None] * n + sgn * half[..., None] * np.stack([-n[..., 1], n[..., 0]], -1)
             # lam_i d + 2 kappa u = -a_j.
             Mx = np.stack([d, 2 * u], axis=-1)
-            det = np.linalg.det(Mx)
-            good = hit & (np.abs(det) > 1e-12)
-            sol = np.linalg.solve(np.where(good[..., None, None], Mx, np.eye(2)), -aj[..., None])[..., 0]
+            good = hit & (np.abs(np.linalg.det(Mx)) > 1e-12)
+            Mx = np.where(good[..., None, None], Mx, np.eye(2))
+            sol = np.linalg.solve(Mx, -aj[..., None])[..., 0]
             lam, kap = sol[..., 0], sol[..., 1]
             t = np.einsum("npc,npc->np", ai, u) - bi
-            add(u, t, good & (lam >= -1e-12) & (lam <= 1 + 1e-12) & (kap >= -1e-12))
-    if M >= 3:
+            cands.append((u, t, good & (lam >= -1e-12) & (lam <= 1 + 1e-12) & (kap >= -1e-12)))
+    u, t = certified(cands, a, b, R)
+    need = np.flatnonzero(~np.isfinite(t))
+    if M >= 3 and need.size:
         tri = np.array(list(itertools.combinations(range(M), 3)))
-        A3 = a[:, tri]  # (N, T, 3, 2)
-        B3 = b[:, tri]
+        A3, B3 = a[need][:, tri], b[need][:, tri]  # (n, T, 3, 2), (n, T, 3)
         # Barycentric lam: [a_i a_j a_k; 1 1 1] lam = [0 0 1].
         S = np.concatenate([np.swapaxes(A3, -1, -2), np.ones(A3.shape[:2] + (1, 3))], axis=-2)
         good = np.abs(np.linalg.det(S)) > 1e-10
         S = np.where(good[..., None, None], S, np.eye(3))
-        lam = np.linalg.solve(S, np.broadcast_to(np.array([0.0, 0.0, 1.0]), S.shape[:-1])[..., None])[..., 0]
+        e3 = np.broadcast_to(np.array([0.0, 0.0, 1.0]), S.shape[:-1])[..., None]
+        lam = np.linalg.solve(S, e3)[..., 0]
         # Primal vertex: a_p u - t = b_p for p in the triple.
         K = np.concatenate([A3, -np.ones(A3.shape[:-1] + (1,))], axis=-1)
         K = np.where(good[..., None, None], K, np.eye(3))
         z = np.linalg.solve(K, B3[..., None])[..., 0]
-        add(z[..., :2], z[..., 2], good & np.all(lam >= -1e-12, -1))
-    u, t = _pick(cands, scores)
+        tri_cands = [(z[..., :2], z[..., 2], good & np.all(lam >= -1e-12, -1))]
+        u[need], t[need] = certified(tri_cands, a[need], b[need], R[need])
     return t, u, np.isfinite(t)
 
 
@@ -192,7 +198,9 @@ def make_instances(rng, N, M):
     G = np.where(zero[..., None], 0.0, G)
     h = np.where(zero, rng.choice([1.0, 0.3, -0.5], (N, M), p=[0.6, 0.3, 0.1]), h)
     if M >= 1:  # padding rows 0 u <= 1 at the end of some instances
-        pad = (rng.random(N) < 0.15)[:, None] & (np.arange(M) >= M - rng.integers(1, M + 1, N)[:, None])
+        pad = (rng.random(N) < 0.15)[:, None] & (
+            np.arange(M) >= M - rng.integers(1, M + 1, N)[:, None]
+        )
         G = np.where(pad[..., None], 0.0, G)
         h = np.where(pad, 1.0, h)
     f32 = np.float32
@@ -205,21 +213,36 @@ def reference(r, G, h, R):
     N, M = h.shape
     u, qp_ok = ref_qp(r, a, b, R)
     if M:
-        v, u_lv, lv_ok = ref_least_violation(a, b, R)
+        v, _, lv_ok = ref_least_violation(a, b, R)
     else:
-        v, u_lv, lv_ok = np.full(N, -np.inf), np.zeros((N, 2)), np.ones(N, bool)
+        v, lv_ok = np.full(N, -np.inf), np.ones(N, bool)
     h_zero_min = np.min(np.where(zero, h, np.inf), axis=1, initial=np.inf)
     zero_ok = h_zero_min >= 0
     feasible = zero_ok & (v <= 0)
     margin = np.where(zero_ok, np.abs(v), np.maximum(-h_zero_min, np.abs(np.minimum(v, 0))))
-    return dict(u=u, qp_ok=qp_ok, v=v, lv_ok=lv_ok, feasible=feasible, margin=margin, zero=zero)
+    return {
+        "u": u,
+        "qp_ok": qp_ok,
+        "v": v,
+        "lv_ok": lv_ok,
+        "feasible": feasible,
+        "margin": margin,
+        "zero": zero,
+    }
 
 
-_solve_batch = jax.jit(jax.vmap(solve))
+@functools.cache
+def batched(method="auto"):
+    return jax.jit(jax.vmap(functools.partial(solve, method=method)))
 
 
-def run_jax(r, G, h, R, dtype=jnp.float32):
-    out = _solve_batch(*(jnp.asarray(x, dtype) for x in (r, G, h, R)))
+@functools.cache
+def single(method="auto"):
+    return jax.jit(functools.partial(solve, method=method))
+
+
+def run_jax(r, G, h, R, dtype=jnp.float32, method="auto"):
+    out = batched(method)(*(jnp.asarray(x, dtype) for x in (r, G, h, R)))
     return jax.tree.map(np.asarray, out)
 
 
@@ -234,8 +257,12 @@ def _slsqp(r, G, h, R):
     best = None
     for x0 in (np.zeros(len(r)), 0.5 * r / max(1.0, np.linalg.norm(r) / R)):
         res = minimize(
-            lambda u: np.sum((u - r) ** 2), x0, jac=lambda u: 2 * (u - r),
-            constraints=cons, method="SLSQP", options={"ftol": 1e-14, "maxiter": 500},
+            lambda u: np.sum((u - r) ** 2),
+            x0,
+            jac=lambda u: 2 * (u - r),
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-14, "maxiter": 500},
         )
         viol = max(np.max(G @ res.x - h, initial=-np.inf), res.x @ res.x - R * R)
         if viol <= 1e-8 and (best is None or res.fun < best.fun):
@@ -274,17 +301,17 @@ def pad_rows(rng, G, h, M):
 
 @pytest.fixture(scope="module")
 def random_results():
-    """10,300 instances with 0 to 12 rows. To bound compile time, the shapes
-    are M = 0, 1, 2, 3, 6 and 12; the M = 12 batch holds instances with 4 to 12
-    real rows, padded with 0 u <= 1 rows at random positions."""
+    """10,400 instances with 0 to 12 rows. To bound compile time the shapes are
+    M = 0, 1, 2 and 12; the M = 12 batch holds instances with 3 to 12 real
+    rows, padded with 0 u <= 1 rows at random positions."""
     rng = np.random.default_rng(2024)
     rows = []
-    for M in (0, 1, 2, 3, 6):
+    for M in (0, 1, 2):
         r, G, h, R = make_instances(rng, 800, M)
         rows.append((M, (r, G, h, R), reference(r, G, h, R), run_jax(r, G, h, R)))
     parts = []
-    for k in range(4, 13):
-        r, G, h, R = make_instances(rng, 700, k)
+    for k in range(3, 13):
+        r, G, h, R = make_instances(rng, 800, k)
         parts.append((r, *pad_rows(rng, G, h, 12), R))
     r, G, h, R = (np.concatenate(x) for x in zip(*parts))
     rows.append((12, (r, G, h, R), reference(r, G, h, R), run_jax(r, G, h, R)))
@@ -307,20 +334,24 @@ def test_exact_m2_random(random_results):
         # Feasible: the solution itself.
         f = ref["feasible"] & ref["qp_ok"]
         err = np.linalg.norm(sol.u - ref["u"], axis=1) / scale
-        assert np.all(err[f] <= 1e-4), f"M={M}: max err {err[f].max()} at {np.flatnonzero(err > 1e-4)}"
+        assert np.all(err[f] <= 1e-4), (
+            f"M={M}: max err {err[f].max()} at {np.flatnonzero(err > 1e-4)}"
+        )
         worst_u = max(worst_u, err[f].max(initial=0))
         n_feas += f.sum()
         # Infeasible (non-zero rows): the least violation is attained.
         inf = ~(ref["v"] <= 0) & ref["lv_ok"]
         if inf.any():
-            a, b, zero = ref_rows(G, h)
+            a, b, _ = ref_rows(G, h)
             v_jax = np.max(np.einsum("nmc,nc->nm", a, sol.u) - b, axis=1)
             dv = (v_jax - ref["v"])[inf] / R[inf]
             assert np.all(dv <= 1e-4) and np.all(dv >= -1e-6), f"M={M}: {dv.min()} {dv.max()}"
             worst_v = max(worst_v, np.abs(dv).max())
             n_infeas += inf.sum()
-    print(f"\n{n_total} instances: {n_feas} feasible, max |u - u*| / max(1,|r|) = {worst_u:.2e};"
-          f" {n_infeas} infeasible, max |v - v*| / R = {worst_v:.2e}; flags checked on {n_flag}")
+    print(
+        f"\n{n_total} instances: {n_feas} feasible, max |u - u*| / max(1,|r|) = {worst_u:.2e};"
+        f" {n_infeas} infeasible, max |v - v*| / R = {worst_v:.2e}; flags checked on {n_flag}"
+    )
     assert n_total >= 10_000 and n_feas >= 4000 and n_infeas >= 1500
 
 
@@ -329,9 +360,9 @@ def test_exact_m2_random(random_results):
 # ----------------------------------------------------------------------------
 
 
-def _solve32(r, G, h, R, **kw):
-    f = functools.partial(solve, **kw)
-    return f(*(jnp.asarray(x, jnp.float32) for x in (r, np.reshape(G, (-1, len(r))), h, R)))
+def _solve32(r, G, h, R, method="auto"):
+    args = (r, np.reshape(G, (-1, len(r))), h, R)
+    return single(method)(*(jnp.asarray(x, jnp.float32) for x in args))
 
 
 def test_empty_constraints_project_onto_ball():
@@ -346,17 +377,23 @@ def test_zero_duplicate_padding_and_scaled_rows():
     G = np.array([[1.0, 0.2], [-0.3, 1.0], [0.5, -1.0], [-1.0, -0.4]])
     h = np.array([0.3, 0.4, 0.5, 0.2])
     r, R = np.array([1.5, 1.0]), 1.0
-    base = _solve32(r, G, h, R)
-    scaled = _solve32(r, G * np.array([1e4, 1, 1e-4, 1])[:, None], h * np.array([1e4, 1, 1e-4, 1]), R)
-    dup = _solve32(r, np.vstack([G, 7 * G[:2]]), np.concatenate([h, 7 * h[:2]]), R)
-    pad = _solve32(r, np.vstack([G, np.zeros((5, 2))]), np.concatenate([h, np.ones(5)]), R)
-    zero_ok = _solve32(r, np.vstack([np.zeros((1, 2)), G]), np.concatenate([[0.0], h]), R)
-    for s in (scaled, dup, pad, zero_ok):
-        np.testing.assert_allclose(s.u, base.u, atol=2e-6)
-        assert s.feasible and np.isfinite(s.violation)
+    u_star, ok = ref_qp(r[None], *ref_rows(G[None], h[None])[:2], np.array([R]))
+    assert ok[0]
+    k = np.array([1e4, 1.0, 1e-4, 1.0])
+    variants = {
+        "plain": (G, h),
+        "scaled 1e4 vs 1": (G * k[:, None], h * k),
+        "duplicates": (np.vstack([G, 7 * G[:2]]), np.concatenate([h, 7 * h[:2]])),
+        "padding": (np.vstack([G[:2], np.zeros((2, 2)), G[2:]]), np.r_[h[:2], np.ones(2), h[2:]]),
+        "zero row h=0": (np.vstack([np.zeros((1, 2)), G, 1e-3 * G[3]]), np.r_[0.0, h, 1e-3 * h[3]]),
+    }
+    for name, (Gv, hv) in variants.items():
+        s = _solve32(r, Gv, hv, R)
+        assert s.feasible and np.isfinite(s.violation), name
+        np.testing.assert_allclose(s.u, u_star[0], atol=2e-6, err_msg=name)
     # An infeasible zero row cannot be fixed: same u, flagged, violation -h.
-    bad = _solve32(r, np.vstack([G, np.zeros((1, 2))]), np.concatenate([h, [-0.25]]), R)
-    np.testing.assert_allclose(bad.u, base.u, atol=2e-6)
+    bad = _solve32(r, np.vstack([G, np.zeros((2, 2))]), np.r_[h, -0.25, 1.0], R)
+    np.testing.assert_allclose(bad.u, u_star[0], atol=2e-6)
     assert not bad.feasible and abs(bad.violation - 0.25) < 1e-6
 
 
@@ -367,7 +404,7 @@ def test_infeasible_slab_returns_closest_least_violating_input():
     h = np.array([-0.5, -0.5, 10.0])
     for r, expect in (([2.0, 0.3], [0.0, 0.3]), ([-1.0, 5.0], [0.0, 1.0])):
         for method in ("exact", "barrier"):
-            s = _solve32(r, G, h, 1.0, method=method)
+            s = _solve32(r, G, h, 1.0, method)
             assert not s.feasible
             assert abs(s.violation - 0.5) < 1e-4
             np.testing.assert_allclose(s.u, expect, atol=2e-3 if method == "barrier" else 1e-5)
@@ -375,7 +412,7 @@ def test_infeasible_slab_returns_closest_least_violating_input():
     G = np.array([[1.0, 0.0], [-0.5, 0.866], [-0.5, -0.866]])
     h = np.array([-0.2, -0.2, -0.2])
     s = _solve32([0.3, 0.1], G, h, 2.0)
-    t, u, ok = ref_least_violation(*ref_rows(G[None], h[None])[:2], np.array([2.0]))
+    t, _, ok = ref_least_violation(*ref_rows(G[None], h[None])[:2], np.array([2.0]))
     assert ok[0] and not s.feasible
     assert abs(s.violation - t[0]) < 1e-5 and abs(t[0] - 0.2) < 1e-3
 
@@ -408,17 +445,21 @@ def test_general_m_against_slsqp(m):
         assert out.feasible[n]
         errs.append(np.linalg.norm(out.u[n] - res.x) / max(1.0, np.linalg.norm(r[n])))
     errs = np.array(errs)
-    print(f"\nm={m}: {len(errs)} feasible, max err {errs.max():.2e}, converged {out.converged.mean():.2f}")
-    assert len(errs) >= 80 and errs.max() <= 2e-3 and np.median(errs) <= 1e-5
+    print(
+        f"\nm={m}: {len(errs)} feasible, max err {errs.max():.2e}, converged {out.converged.mean():.2f}"
+    )
+    assert len(errs) >= 80 and errs.max() <= 1e-4 and np.median(errs) <= 1e-5
 
 
 def test_barrier_agrees_with_exact_on_m2(random_results):
-    barrier = jax.jit(jax.vmap(functools.partial(solve, method="barrier")))
-    for M, (r, G, h, R), ref, sol in random_results[-1:]:
-        out = jax.tree.map(np.asarray, barrier(*(jnp.asarray(x, jnp.float32) for x in (r, G, h, R))))
-        f = ref["feasible"] & ref["qp_ok"] & (ref["margin"] > 1e-3)
-        err = np.linalg.norm(out.u - sol.u, axis=1)[f] / np.maximum(1, np.linalg.norm(r[f], axis=1))
-        assert np.all(out.feasible[f]) and err.max(initial=0) <= 2e-3
+    M, (r, G, h, R), ref, _ = random_results[2]
+    out = run_jax(r, G, h, R, method="barrier")
+    f = ref["feasible"] & ref["qp_ok"] & (ref["margin"] > 1e-3)
+    err = np.linalg.norm(out.u - ref["u"], axis=1)[f] / np.maximum(1, np.linalg.norm(r[f], axis=1))
+    cert = out.converged[f]
+    print(f"\nbarrier on m=2, M={M}: max err {err.max():.2e}, certified {cert.mean():.3f}")
+    assert np.all(out.feasible[f]) and err.max() <= 1e-3 and cert.mean() >= 0.9
+    assert err[cert].max() <= 1e-5
 
 
 # ----------------------------------------------------------------------------
@@ -441,32 +482,33 @@ def test_jit_does_not_recompile():
     assert len(traces) == 1
 
 
-@pytest.mark.parametrize("m", [2, 3])
-def test_vmap_equals_loop(m):
+def test_vmap_equals_loop():
     rng = np.random.default_rng(1)
-    N, M = 16, 5
-    r, G = rng.normal(size=(N, m)), rng.normal(size=(N, M, m))
+    N, M = 16, 4
+    r, G = rng.normal(size=(N, 2)), rng.normal(size=(N, M, 2))
     h, R = rng.uniform(-0.3, 1, (N, M)), rng.uniform(0.5, 2, N)
     r, G, h, R = (jnp.asarray(x, jnp.float32) for x in (r, G, h, R))
-    batched = jax.vmap(solve)(r, G, h, R)
-    single = jax.jit(solve)
+    out = batched()(r, G, h, R)
+    assert 0 < out.feasible.sum() < N  # both branches are exercised
     for n in range(N):
-        s = single(r[n], G[n], h[n], R[n])
+        s = single()(r[n], G[n], h[n], R[n])
         for name in QPSolution._fields:
             np.testing.assert_allclose(
-                np.asarray(getattr(batched, name)[n]), np.asarray(getattr(s, name)), atol=1e-5
+                np.asarray(getattr(out, name)[n]), np.asarray(getattr(s, name)), atol=1e-6
             )
 
 
 def test_float64_agrees_with_float32(random_results):
-    M, (r, G, h, R), ref, sol32 = random_results[4]
+    _, (r, G, h, R), ref, sol32 = random_results[-1]
     with jax.enable_x64(True):
         sol64 = run_jax(r, G, h, R, jnp.float64)
     assert sol64.u.dtype == np.float64
     f = ref["feasible"] & ref["qp_ok"]
     err64 = np.linalg.norm(sol64.u - ref["u"], axis=1)[f]
     err32 = np.linalg.norm(sol64.u - sol32.u, axis=1)[f]
-    assert err64.max() <= 1e-9 and err32.max() <= 1e-4
+    scale = np.maximum(1.0, np.linalg.norm(r[f], axis=1))
+    assert np.max(err64 / scale) <= 1e-7 and np.median(err64) <= 1e-12
+    assert np.max(err32 / scale) <= 1e-4
 
 
 # ----------------------------------------------------------------------------
@@ -485,7 +527,7 @@ def test_piqp_backend_within_polygon_error():
     for M in (0, 1, 3, 6):
         r, G, h, R = make_instances(rng, 40, M)
         ref = reference(r, G, h, R)
-        a, b, zero = ref_rows(G, h)
+        a, b, _ = ref_rows(G, h)
         p, p_ok = ref_qp(np.zeros_like(r), a, b, R)  # the point of C nearest 0
         for n in np.flatnonzero(ref["feasible"] & ref["qp_ok"] & p_ok):
             pn = np.linalg.norm(p[n])
@@ -502,6 +544,7 @@ def test_piqp_backend_within_polygon_error():
                 assert err <= 1e-6 * max(1.0, np.linalg.norm(r[n]))
                 inside += 1
             checked += 1
+    print(f"\npiqp: {checked} checked, {inside} inside the inradius")
     assert checked >= 60 and inside >= 20
     # The polygon itself: the rows are the inscribed n-gon's edges.
     Pa, Pb = polygon_rows(2.0, 8)

@@ -5,7 +5,9 @@
 with an RBF kernel ``k(a, b) = exp(-|a - b|^2 / (2 l^2))``. ``mu_V`` (n,) and
 ``mu_u`` (n, 2) are the posterior means at the base points ``X#`` (n, 2); the model
 is linear in them, which is what the second-order and constrained trainers use.
-``s2`` is a small jitter that keeps the Gram matrix invertible in float32.
+``s2`` is a jitter (default 1e-2) that keeps ``(K + s2 I)^{-1}`` small: with
+1e-4 its entries reach ~2e3 and float32 evaluation of ``V`` cancels
+catastrophically (measured: jitted and eager V differed by 0.02).
 Outside the base points' support the mean decays to the prior 0, so a GP
 primitive is trusted only inside its training domain (MATH.md section 6).
 """
@@ -55,7 +57,7 @@ class GPModel(ValueModel):
     mu_v: Float[Array, " n"]
     mu_u: Float[Array, "n 2"]
 
-    def __init__(self, base, lengthscale=0.75, jitter=1e-4, mu_v=None, mu_u=None, kinv=None):
+    def __init__(self, base, lengthscale=0.75, jitter=1e-2, mu_v=None, mu_u=None, kinv=None):
         base = jnp.asarray(base, jnp.float32)
         n = base.shape[0]
         self.base = base
@@ -87,6 +89,32 @@ class GPModel(ValueModel):
 
     def policy(self, x):
         return rbf(x, self.base, self.lengthscale) @ (self.kinv @ self.mu_u)
+
+    # --- linear-in-the-head view shared with the MLP (used by hjb_jax.updates)
+    @property
+    def critic_head(self):
+        return self.mu_v
+
+    @property
+    def actor_head(self):
+        return self.mu_u
+
+    def critic_features(self, x):
+        return self.features(x)
+
+    def actor_features(self, x):
+        return self.features(x)
+
+    def critic_directional(self, x, d):
+        return self.directional_features(x, d)
+
+    def with_heads(self, critic_head=None, actor_head=None):
+        m = self
+        if critic_head is not None:
+            m = eqx.tree_at(lambda t: t.mu_v, m, critic_head)
+        if actor_head is not None:
+            m = eqx.tree_at(lambda t: t.mu_u, m, actor_head)
+        return m
 
     def directional_features(self, x: Float[Array, "N 2"], d: Float[Array, "N 2"]) -> Float[Array, "N n"]:
         """Rows ``dJ(x_i)/dx . d_i`` so that ``grad V(x_i) . d_i = rows @ mu_v`` (by ``jax.jvp``)."""

@@ -1,0 +1,33 @@
+# hjb-compose: a composed controller on a scenario. Every key is typed by
+# hjb_jax.cli.compose.ComposeConfig (unknown keys fail).
+defaults:
+  - compose_schema
+  - scenario: street_crossing
+  - _self_
+
+goal: null        # goal primitive directory (hjb-train element=goal ...)
+obstacle: null    # car primitive directory, reused for every car (rotated by pi in -x lanes)
+controller: learned   # learned | oracle
+episodes: 100
+seed: 0
+out_dir: outputs/compose/${controller}-s${seed}
+p: 1.0
+c: 1.0
+V_min: 0.6        # safe set V >= V_min^(1/p) (learned composer)
+domain_margin: 1.0   # obstacles are trusted to domain_radius - domain_margin
+pullback: 0.35     # the goal state is pulled onto this fraction of its domain
+oracle_margin: 0.05
+cbf_tol: 0.01
+figures: true
+gif: true
+gif_stride: 3
+timing_calls: 300
+
+hydra:
+  run:
+    dir: ${out_dir}
+  sweep:
+    dir: multirun/compose
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

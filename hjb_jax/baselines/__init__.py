@@ -1,0 +1,1 @@
+"""Baselines the composed primitives are compared with (MATH.md section 7)."""

@@ -1,0 +1,415 @@
+"""Online composition of element primitives: the CBF-like QCQP of MATH.md section 5.
+
+A scene is a list of :class:`ElementSpec` (a primitive, a pose and the
+element's world-frame velocity). :func:`make_composer` checks it (outside jit)
+and packs it into a :class:`Composer` pytree; :func:`compose_step` is the pure,
+jittable, vmappable control law
+
+    u = argmin_u |u - u_g|^2   s.t.   Eq. (11) for each active obstacle,  |u| <= u_max
+
+(Eq. (12)), solved exactly by :func:`hjb_jax.qcqp.solve`.
+
+Frames (MATH.md section 6): obstacle ``j`` with pose ``(p_j, theta_j)`` is
+evaluated at ``x_j = Rot(theta_j)^T (p_agent - p_j)`` and its policy is rotated
+back, ``u*_world = Rot(theta_j) u*_j``. Each primitive keeps the motion it was
+trained with; the composer never reads element velocities at run time (they
+are checked once, at construction, against the primitive's training motion).
+
+Eq. (11) with the corrected sign, in the general ``R``, ``u_c`` form of Eq. (10)
+and divided by ``p V^{p-1} > 0`` (the same half-plane, but finite as ``V -> 0``):
+
+    (u* - u_c)^T R u  <=  (c / p) (V^p - V_min) V^{1-p}
+                          + 1/2 u*^T R u* - 1/2 u_c^T R u_c - q + lambda V,
+
+all in the element frame; the row is rotated to the world frame by
+``Rot(theta_j)``. ``V`` is floored at ``v_floor`` so that ``V <= 0`` (inside the
+element, or a learned undershoot) gives a finite row.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from hjb_jax import qcqp
+from hjb_jax.models.gp import GPModel, rbf
+from hjb_jax.primitive import Primitive
+
+__all__ = [
+    "ComposeInfo",
+    "Composer",
+    "ElementSpec",
+    "ObstacleGroup",
+    "cbf_row",
+    "compose_step",
+    "make_composer",
+    "pull_back",
+    "rot",
+    "to_element_frame",
+]
+
+
+# ----------------------------------------------------------------------------- frames
+def rot(theta: Float[ArrayLike, ...]) -> Float[Array, "... 2 2"]:
+    """Rotation matrices ``Rot(theta)``: shape ``theta.shape + (2, 2)``."""
+    theta = jnp.asarray(theta, jnp.float32)
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def to_element_frame(agent_pos: Float[ArrayLike, 2], positions: Float[ArrayLike, "n 2"],
+                     heading: Float[ArrayLike, " n"]) -> Float[Array, "n 2"]:
+    """``x_j = Rot(theta_j)^T (p_agent - p_j)`` for each element: (n, 2)."""
+    R = rot(heading)
+    d = jnp.asarray(agent_pos) - jnp.asarray(positions)
+    return jnp.einsum("nji,nj->ni", R, d)
+
+
+def pull_back(x: Float[Array, 2], radius: Float[ArrayLike, ""]) -> Float[Array, 2]:
+    """``x`` moved onto the disc ``|x| <= radius`` along its own ray (MATH.md section 6)."""
+    n = jnp.linalg.norm(x)
+    return x * jnp.minimum(1.0, radius / jnp.maximum(n, 1e-12))
+
+
+# ----------------------------------------------------------------------------- scene spec
+def _vec2(name: str, value) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of numbers (got {value!r})") from None
+    if v.shape != (2,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be a finite pair [x, y] (got {value!r})")
+    return v
+
+
+@dataclass(frozen=True)
+class ElementSpec:
+    """One element of a scene; validated on construction (plain Python, not a pytree).
+
+    Attributes:
+        primitive: the trained element (its frame, motion, cost and domain).
+        position: (2,) world position ``p_j`` (initial position, for moving elements).
+        heading: ``theta_j`` in radians: the primitive's frame in the world.
+        velocity: (2,) constant world-frame velocity. It must equal
+            ``Rot(theta_j) primitive.velocity`` within ``tol`` (a primitive is used
+            only with the motion it was trained on, MATH.md section 6).
+        role: ``"goal"`` or ``"obstacle"``.
+        c: optional CBF rate of this obstacle (overrides the composer's ``c``).
+        name: label used in error messages.
+        tol: velocity tolerance, absolute plus relative to the speed.
+    """
+
+    primitive: Primitive
+    position: tuple = (0.0, 0.0)
+    heading: float = 0.0
+    velocity: tuple = (0.0, 0.0)
+    role: str = "obstacle"
+    c: float | None = None
+    name: str = ""
+    tol: float = 1e-3
+
+    def __post_init__(self):
+        label = self.name or self.role
+        if self.role not in ("goal", "obstacle"):
+            raise ValueError(f"element '{label}': role must be 'goal' or 'obstacle' (got {self.role!r})")
+        for f in ("velocity", "value", "policy", "domain_radius", "cost", "discount"):
+            if not hasattr(self.primitive, f):
+                raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
+                                 f"(missing {f!r}; got {type(self.primitive).__name__})")
+        pos = _vec2(f"element '{label}': position", self.position)
+        vel = _vec2(f"element '{label}': velocity", self.velocity)
+        th = float(self.heading)
+        if not math.isfinite(th):
+            raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
+        if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
+            raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
+        object.__setattr__(self, "position", tuple(pos.tolist()))
+        object.__setattr__(self, "velocity", tuple(vel.tolist()))
+        object.__setattr__(self, "heading", th)
+        trained = np.round(np.asarray(self.primitive.velocity, dtype=float), 6)
+        c, s = math.cos(th), math.sin(th)
+        local = np.array([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])  # Rot^T v
+        err = float(np.linalg.norm(local - trained))
+        if err > self.tol * (1.0 + float(np.linalg.norm(trained))):
+            hint = ""
+            sp_w, sp_t = float(np.linalg.norm(vel)), float(np.linalg.norm(trained))
+            if sp_t > 0 and abs(sp_w - sp_t) <= self.tol * (1.0 + sp_t):
+                want = math.atan2(vel[1], vel[0]) - math.atan2(trained[1], trained[0])
+                want = want % (2 * math.pi)
+                want = want - 2 * math.pi if want > math.pi + 1e-9 else want
+                hint = f"; heading={want:.6g} would match"
+            elif sp_t != sp_w:
+                hint = f"; speeds differ ({sp_w:g} vs {sp_t:g}): train a primitive for this motion"
+            raise ValueError(
+                f"element '{label}': world velocity {vel.tolist()} seen in the element frame "
+                f"(heading {th:g} rad) is {(np.round(local, 6) + 0.0).tolist()}, but its primitive was "
+                f"trained moving at {trained.tolist()}{hint}")
+
+
+# ----------------------------------------------------------------------------- composer pytree
+class GPMean(eqx.Module):
+    """A GP primitive's posterior mean, Eq. (7), with ``K^{-1} mu`` precomputed.
+
+    Same ``value``/``policy`` as :class:`hjb_jax.models.gp.GPModel` (up to float
+    rounding), without the (n, n) matrix-vector products per call: the composer
+    evaluates every obstacle every control step.
+    """
+
+    base: Float[Array, "n 2"]
+    lengthscale: Float[Array, ""]
+    alpha_v: Float[Array, " n"]
+    alpha_u: Float[Array, "n 2"]
+
+    @classmethod
+    def of(cls, m: GPModel) -> GPMean:
+        return cls(m.base, m.lengthscale, m.kinv @ m.mu_v, m.kinv @ m.mu_u)
+
+    def value(self, x: Float[Array, "N 2"]) -> Float[Array, " N"]:
+        return rbf(x, self.base, self.lengthscale) @ self.alpha_v
+
+    def policy(self, x: Float[Array, "N 2"]) -> Float[Array, "N 2"]:
+        return rbf(x, self.base, self.lengthscale) @ self.alpha_u
+
+
+def _deployable(prim: Primitive) -> Primitive:
+    """``prim`` with a GP model replaced by its cached :class:`GPMean` (others unchanged)."""
+    if isinstance(prim.model, GPModel):
+        return eqx.tree_at(lambda t: t.model, prim, GPMean.of(prim.model))
+    return prim
+
+
+class ObstacleGroup(eqx.Module):
+    """Obstacles that share one primitive: one model, stacked poses (evaluated batched).
+
+    Attributes:
+        primitive: the shared primitive.
+        heading: (n,) headings ``theta_j``.
+        c: (n,) CBF rates.
+        index: static positions of these obstacles in ``element_positions``.
+    """
+
+    primitive: Primitive
+    heading: Float[Array, " n"]
+    c: Float[Array, " n"]
+    index: tuple[int, ...] = eqx.field(static=True)
+
+
+class Composer(eqx.Module):
+    """The composed controller of Eq. (12) for one scene (a pytree; numbers are traced).
+
+    Attributes:
+        goal: goal primitive.
+        goal_position: (2,) goal position (default for :func:`compose_step`).
+        goal_heading: () goal heading.
+        groups: obstacle groups (one per distinct primitive).
+        p: () sharpening exponent, ``0 < p <= 1`` (the paper's ``q``).
+        V_min: () safety level, ``h = V^p - V_min``.
+        u_max: () input bound of Eq. (12).
+        domain_margin: () an obstacle is active iff ``|x_j| <= domain_radius - domain_margin``.
+        pullback: () fraction of the goal's domain radius onto which the goal state is pulled.
+        n_obstacles: static number of obstacles ``J``.
+        v_floor: static floor on ``V`` inside Eq. (11) (keeps ``V^{1-p}``, ``V^p`` finite).
+        sign: static +1 (Eq. (11), corrected) or -1 (the paper's printed sign, for tests only).
+    """
+
+    goal: Primitive
+    goal_position: Float[Array, " 2"]
+    goal_heading: Float[Array, ""]
+    groups: tuple[ObstacleGroup, ...]
+    p: Float[Array, ""]
+    V_min: Float[Array, ""]
+    u_max: Float[Array, ""]
+    domain_margin: Float[Array, ""]
+    pullback: Float[Array, ""]
+    n_obstacles: int = eqx.field(static=True)
+    v_floor: float = eqx.field(static=True, default=1e-6)
+    sign: int = eqx.field(static=True, default=1)
+
+    def step(self, agent_pos: Float[ArrayLike, 2], element_positions: Float[ArrayLike, "J 2"]
+             ) -> tuple[Float[Array, 2], ComposeInfo]:
+        """:func:`compose_step` as a method (the controller interface of ``scenarios``)."""
+        return compose_step(self, agent_pos, element_positions)
+
+    @property
+    def headings(self) -> Float[Array, " J"]:
+        """(J,) obstacle headings in ``element_positions`` order."""
+        out = jnp.zeros(self.n_obstacles, jnp.float32)
+        for g in self.groups:
+            out = out.at[np.asarray(g.index)].set(g.heading)
+        return out
+
+    @property
+    def c(self) -> Float[Array, " J"]:
+        """(J,) CBF rates in ``element_positions`` order."""
+        out = jnp.zeros(self.n_obstacles, jnp.float32)
+        for g in self.groups:
+            out = out.at[np.asarray(g.index)].set(g.c)
+        return out
+
+
+class ComposeInfo(NamedTuple):
+    """What one composer step saw and decided (a pytree; batches under vmap).
+
+    Attributes:
+        V: (J,) ``V_j`` at the agent (0 for inactive obstacles).
+        h: (J,) ``h_j = max(V_j, v_floor)^p - V_min`` (0 for inactive obstacles).
+        active: (J,) bool, obstacle inside its trusted domain (its row is in the QP).
+        G: (J, 2) world-frame rows of Eq. (11) (zero rows for inactive obstacles).
+        rhs: (J,) right-hand sides (1 for inactive obstacles: ``0 u <= 1``).
+        u_goal: (2,) ``u_g``, the goal primitive's world-frame input.
+        feasible: () bool, from :func:`hjb_jax.qcqp.solve`.
+        violation: () largest normalised row violation of the returned ``u``.
+    """
+
+    V: Float[Array, " J"]
+    h: Float[Array, " J"]
+    active: Bool[Array, " J"]
+    G: Float[Array, "J 2"]
+    rhs: Float[Array, " J"]
+    u_goal: Float[Array, " 2"]
+    feasible: Bool[Array, ""]
+    violation: Float[Array, ""]
+
+
+def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
+                  V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
+                  pullback: float = 0.35, v_floor: float = 1e-6, sign: int = 1) -> Composer:
+    """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
+
+    The defaults were tuned for GP primitives from the default trainer (q = 0.5,
+    lambda = 0, training disc 5.5) on street crossings of several densities and
+    layouts (``experiments/demo.py``): ``V >= 0.6`` keeps about 0.3 m behind a car
+    at 0.8, 0.5 m beside it and 1.25 m ahead of it; the car primitive is trusted
+    to 4.5 m (``domain_margin = 1``) and the goal primitive is read at 35% of its
+    disc (about 1.9 m), where its policy is accurate.
+
+    Args:
+        elements: exactly one ``role="goal"`` element and any number of obstacles.
+            The order of the obstacles is the order of ``element_positions`` in
+            :func:`compose_step`.
+        p: sharpening exponent in (0, 1].
+        c: CBF rate, a scalar or one per obstacle (``ElementSpec.c`` overrides).
+        V_min: safety level >= 0 (the safe set is ``V >= V_min^{1/p}``).
+        u_max: input bound; default the goal primitive's ``u_max``.
+        domain_margin: shrink each obstacle's trusted disc by this much (>= 0).
+        pullback: the goal state is pulled onto ``pullback * goal.domain_radius``, in (0, 1].
+        v_floor: floor on ``V`` in Eq. (11), > 0.
+        sign: +1 (default). -1 reproduces the paper's printed sign (an erratum; tests only).
+    """
+    goals = [e for e in elements if e.role == "goal"]
+    obstacles = [e for e in elements if e.role == "obstacle"]
+    if len(goals) != 1:
+        raise ValueError(f"a scene needs exactly one goal element (got {len(goals)})")
+    if not (math.isfinite(p) and 0.0 < p <= 1.0):
+        raise ValueError(f"p must be in (0, 1] (got {p})")
+    if not (math.isfinite(V_min) and V_min >= 0.0):
+        raise ValueError(f"V_min must be >= 0 (got {V_min})")
+    if not (math.isfinite(domain_margin) and domain_margin >= 0.0):
+        raise ValueError(f"domain_margin must be >= 0 (got {domain_margin})")
+    if not (0.0 < pullback <= 1.0):
+        raise ValueError(f"pullback must be in (0, 1] (got {pullback})")
+    if sign not in (1, -1):
+        raise ValueError(f"sign must be +1 or -1 (got {sign})")
+    cs = np.broadcast_to(np.asarray(c, dtype=float), (len(obstacles),)) if np.ndim(c) == 0 else \
+        np.asarray(c, dtype=float)
+    if cs.shape != (len(obstacles),):
+        raise ValueError(f"c must be a scalar or one value per obstacle ({len(obstacles)}); "
+                         f"got shape {cs.shape}")
+    cs = np.array([e.c if e.c is not None else ci for e, ci in zip(obstacles, cs)], dtype=float)
+    if not np.all(np.isfinite(cs) & (cs > 0)):
+        raise ValueError(f"c must be > 0 (got {cs.tolist()})")
+    g = goals[0]
+    u_max = float(g.primitive.u_max) if u_max is None else float(u_max)
+    if not (math.isfinite(u_max) and u_max > 0):
+        raise ValueError(f"u_max must be > 0 (got {u_max})")
+    by_prim: dict[int, list[int]] = {}
+    for j, e in enumerate(obstacles):
+        by_prim.setdefault(id(e.primitive), []).append(j)
+    groups = tuple(
+        ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
+                      heading=jnp.asarray([obstacles[j].heading for j in idx], jnp.float32),
+                      c=jnp.asarray(cs[idx], jnp.float32), index=tuple(idx))
+        for idx in by_prim.values())
+    f32 = jnp.float32
+    return Composer(goal=_deployable(g.primitive), goal_position=jnp.asarray(g.position, f32),
+                    goal_heading=f32(g.heading), groups=groups, p=f32(p), V_min=f32(V_min),
+                    u_max=f32(u_max), domain_margin=f32(domain_margin), pullback=f32(pullback),
+                    n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign))
+
+
+# ----------------------------------------------------------------------------- Eq. (11)
+def cbf_row(V: Float[Array, " n"], u_star: Float[Array, "n 2"], prim: Primitive, c: Float[Array, " n"],
+            p, V_min, v_floor: float = 1e-6, sign: int = 1):
+    """Eq. (11) of MATH.md (general ``R``, ``u_c`` form via Eq. (10)), in the element frame.
+
+    Divided by ``p V^{p-1}``: returns rows ``a`` (n, 2) and offsets ``b`` (n,) of
+    ``a . u <= b`` together with ``h = V^p - V_min`` (n,), with ``V`` floored at
+    ``v_floor``. ``sign = -1`` flips the last term (the paper's misprint).
+    """
+    cost = prim.cost
+    Vc = jnp.maximum(V, v_floor)
+    Vp = Vc**p
+    h = Vp - V_min
+    du = u_star - cost.u_c
+    a = du @ cost.R.T  # (R (u* - u_c))^T, R symmetric
+    quad = 0.5 * jnp.einsum("ni,ij,nj->n", u_star, cost.R, u_star) - 0.5 * cost.u_c @ cost.R @ cost.u_c
+    vdot0 = quad - cost.q + prim.discount * Vc  # Vdot at u = 0, Eq. (10)
+    b = (c / p) * h * Vc ** (1.0 - p) + sign * vdot0
+    return a, b, h
+
+
+def compose_step(composer: Composer, agent_pos: Float[ArrayLike, 2],
+                 element_positions: Float[ArrayLike, "J 2"],
+                 goal_position: Float[ArrayLike, 2] | None = None
+                 ) -> tuple[Float[Array, 2], ComposeInfo]:
+    """One step of the composed controller, Eq. (12) of MATH.md. Pure: jit and vmap it.
+
+    Args:
+        composer: from :func:`make_composer`.
+        agent_pos: (2,) agent position (world).
+        element_positions: (J, 2) obstacle positions (world), in the scene's order.
+        goal_position: (2,) optional; defaults to ``composer.goal_position``.
+
+    Returns:
+        ``u`` (2,) with ``|u| <= u_max``, and a :class:`ComposeInfo`.
+    """
+    agent_pos = jnp.asarray(agent_pos, jnp.float32)
+    pos = jnp.asarray(element_positions, jnp.float32).reshape(composer.n_obstacles, 2)
+    J = composer.n_obstacles
+    V_all = jnp.zeros(J, jnp.float32)
+    h_all = jnp.zeros(J, jnp.float32)
+    act_all = jnp.zeros(J, bool)
+    G = jnp.zeros((J, 2), jnp.float32)
+    rhs = jnp.ones(J, jnp.float32)
+    for grp in composer.groups:
+        idx = np.asarray(grp.index)
+        prim = grp.primitive
+        x = to_element_frame(agent_pos, pos[idx], grp.heading)  # (n, 2)
+        V = prim.value(x)
+        us = prim.policy(x)
+        a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
+                              composer.sign)
+        a = jnp.einsum("nij,nj->ni", rot(grp.heading), a_loc)
+        ok = jnp.all(jnp.isfinite(a), -1) & jnp.isfinite(b)
+        active = (jnp.linalg.norm(x, axis=-1) <= prim.domain_radius - composer.domain_margin) & ok
+        V_all = V_all.at[idx].set(jnp.where(active, V, 0.0))
+        h_all = h_all.at[idx].set(jnp.where(active, h, 0.0))
+        act_all = act_all.at[idx].set(active)
+        G = G.at[idx].set(jnp.where(active[:, None], a, 0.0))
+        rhs = rhs.at[idx].set(jnp.where(active, b, 1.0))
+    gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
+    xg = to_element_frame(agent_pos, gp[None], composer.goal_heading[None])[0]
+    xg = pull_back(xg, composer.pullback * composer.goal.domain_radius)
+    u_goal = rot(composer.goal_heading) @ composer.goal.policy(xg[None])[0]
+    u_goal = jnp.where(jnp.all(jnp.isfinite(u_goal)), u_goal, 0.0)
+    sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
+    info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
+                       feasible=sol.feasible, violation=sol.violation)
+    return sol.u, info

@@ -1,0 +1,423 @@
+"""Closed-loop scenarios: the street crossing with two-way traffic, rollouts, metrics.
+
+A :class:`Scene` is a pytree of the true world: car geometry, poses and
+constant velocities, the goal, the agent (a disc of radius ``agent_radius``,
+single integrator, ``|u| <= u_max``). The simulator moves the cars with their
+true velocities; a controller only ever sees the agent's position and the
+cars' current positions (as a sensor would give them), through
+
+    controller.step(agent_pos (2,), car_positions (J, 2)) -> (u (2,), ComposeInfo)
+
+which both :class:`hjb_jax.compose.Composer` (learned, model-free) and
+:class:`hjb_jax.baselines.oracle.Oracle` (model-based) implement.
+
+:func:`rollout` is one ``lax.scan`` over time; :func:`rollout_batch` vmaps it
+over seeds (one jit boundary). :func:`episode_metrics` turns a batch of
+episodes into the numbers reported by ``hjb-compose``.
+
+Street crossing (defaults, after the paper's figure): the agent starts at
+(0, 0), the 2x2 goal square is centred at (0, 10) across the street, and 4x2
+cars drive at 0.8 in two lanes centred at y = 3 (towards +x) and y = 7
+(towards -x): the lanes cover y in [2, 4] and [6, 8], with a 2 m median
+between them. Each lane holds ``cars_per_lane`` cars
+``car_gap`` apart on a street of length ``cars_per_lane * car_gap`` that wraps
+around (x in [-L/2, L/2)), so traffic is continuous; each seed draws a phase
+per lane and a jitter per car.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from hjb_jax.compose import ElementSpec, to_element_frame
+from hjb_jax.config import ConfigError
+from hjb_jax.geometry import Rectangle
+
+__all__ = [
+    "COLLISION",
+    "RUNNING",
+    "SUCCESS",
+    "Episode",
+    "Scene",
+    "StreetCrossing",
+    "car_positions",
+    "clearance",
+    "element_specs",
+    "episode_metrics",
+    "initial_cars",
+    "rollout",
+    "rollout_batch",
+    "street_scene",
+    "time_step_us",
+    "validate_street_crossing",
+]
+
+RUNNING, SUCCESS, COLLISION = 0, 1, 2
+
+
+@dataclass
+class StreetCrossing:
+    """Street crossing with two-way traffic (all lengths in metres, times in seconds).
+
+    Attributes:
+        lane_y: lane centre lines (y), one per lane.
+        lane_direction: +1 (cars drive towards +x) or -1, one per lane.
+        car_speed: car speed.
+        cars_per_lane: cars in each lane.
+        car_gap: distance between consecutive car centres in a lane; the street
+            wraps around at length ``cars_per_lane * car_gap``.
+        car_jitter: each car is shifted along its lane by U(-car_jitter, car_jitter)
+            per seed (on top of a U(0, car_gap) phase per lane).
+        car_size: [width (along the lane), height].
+        start: agent start position.
+        goal: goal square centre.
+        goal_size: [width, height] of the goal square.
+        dt: control and simulation step.
+        horizon: steps before a timeout.
+        u_max: agent speed bound.
+        agent_radius: the agent is a disc; it collides when ``car.sdf <= agent_radius``.
+    """
+
+    lane_y: list = field(default_factory=lambda: [3.0, 7.0])
+    lane_direction: list = field(default_factory=lambda: [1, -1])
+    car_speed: float = 0.8
+    cars_per_lane: int = 4
+    car_gap: float = 10.0
+    car_jitter: float = 1.0
+    car_size: list = field(default_factory=lambda: [4.0, 2.0])
+    start: list = field(default_factory=lambda: [0.0, 0.0])
+    goal: list = field(default_factory=lambda: [0.0, 10.0])
+    goal_size: list = field(default_factory=lambda: [2.0, 2.0])
+    dt: float = 0.1
+    horizon: int = 300
+    u_max: float = 1.0
+    agent_radius: float = 0.1
+
+
+def _pair(name, v) -> list[float]:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a pair of numbers (got {v!r})") from None
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise ConfigError(f"{name} must be a finite pair [x, y] (got {v!r})")
+    return a.tolist()
+
+
+def _pos(name, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number (got {v!r})") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ConfigError(f"{name} must be > 0 (got {v!r})")
+    return f
+
+
+def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> StreetCrossing:
+    """Range checks; raises ``ConfigError`` with one line naming the field."""
+    lanes = list(cfg.lane_y) if cfg.lane_y is not None else []
+    dirs = list(cfg.lane_direction) if cfg.lane_direction is not None else []
+    if len(lanes) == 0:
+        raise ConfigError(f"{prefix}lane_y must list at least one lane")
+    if len(dirs) != len(lanes):
+        raise ConfigError(f"{prefix}lane_direction must have one entry per lane ({len(lanes)}); "
+                          f"got {dirs}")
+    for i, d in enumerate(dirs):
+        if d not in (1, -1):
+            raise ConfigError(f"{prefix}lane_direction[{i}] must be +1 or -1 (got {d!r})")
+    for i, y in enumerate(lanes):
+        try:
+            ok = math.isfinite(float(y))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"{prefix}lane_y[{i}] must be a finite number (got {y!r})")
+    _pos(f"{prefix}car_speed", cfg.car_speed)
+    if not isinstance(cfg.cars_per_lane, (int, np.integer)) or cfg.cars_per_lane < 1:
+        raise ConfigError(f"{prefix}cars_per_lane must be an integer >= 1 (got {cfg.cars_per_lane!r})")
+    if not isinstance(cfg.horizon, (int, np.integer)) or cfg.horizon < 1:
+        raise ConfigError(f"{prefix}horizon must be an integer >= 1 (got {cfg.horizon!r})")
+    w, hgt = _pair(f"{prefix}car_size", cfg.car_size)
+    _pos(f"{prefix}car_size[0]", w)
+    _pos(f"{prefix}car_size[1]", hgt)
+    gw, gh = _pair(f"{prefix}goal_size", cfg.goal_size)
+    _pos(f"{prefix}goal_size[0]", gw)
+    _pos(f"{prefix}goal_size[1]", gh)
+    _pair(f"{prefix}start", cfg.start)
+    _pair(f"{prefix}goal", cfg.goal)
+    gap = _pos(f"{prefix}car_gap", cfg.car_gap)
+    jit = float(cfg.car_jitter)
+    if not (math.isfinite(jit) and jit >= 0):
+        raise ConfigError(f"{prefix}car_jitter must be >= 0 (got {cfg.car_jitter!r})")
+    if gap - 2 * jit <= w:
+        raise ConfigError(f"{prefix}car_gap ({gap:g}) must exceed car_size[0] + 2 car_jitter "
+                          f"({w + 2 * jit:g}) so that cars in a lane never overlap")
+    dt = _pos(f"{prefix}dt", cfg.dt)
+    _pos(f"{prefix}u_max", cfg.u_max)
+    r = float(cfg.agent_radius)
+    if not (math.isfinite(r) and r >= 0):
+        raise ConfigError(f"{prefix}agent_radius must be >= 0 (got {cfg.agent_radius!r})")
+    if dt * (float(cfg.u_max) + float(cfg.car_speed)) > 0.5 * min(w, hgt):
+        raise ConfigError(f"{prefix}dt ({dt:g}) is too coarse: agent and car could pass through "
+                          "each other within one step")
+    return cfg
+
+
+class Scene(eqx.Module):
+    """The true world of a street crossing (a pytree; numbers traced, sizes static).
+
+    Attributes:
+        car_shape: the car rectangle (car frame: x along its motion).
+        goal_shape: the goal rectangle.
+        goal_position: (2,).
+        start: (2,) agent start.
+        headings: (J,) car headings (0 for +x, pi for -x).
+        velocities: (J, 2) true world velocities.
+        base_positions: (J, 2) car positions before the per-seed phase and jitter.
+        lane: (J,) lane index of each car.
+        direction: (J,) +1 / -1 per car.
+        street_length: () wrap-around length L (cars live in x in [-L/2, L/2)).
+        car_gap, car_jitter, dt, u_max, agent_radius: () scalars.
+        n_lanes, horizon: static ints.
+    """
+
+    car_shape: Rectangle
+    goal_shape: Rectangle
+    goal_position: Float[Array, " 2"]
+    start: Float[Array, " 2"]
+    headings: Float[Array, " J"]
+    velocities: Float[Array, "J 2"]
+    base_positions: Float[Array, "J 2"]
+    lane: Int[Array, " J"]
+    direction: Float[Array, " J"]
+    street_length: Float[Array, ""]
+    car_gap: Float[Array, ""]
+    car_jitter: Float[Array, ""]
+    dt: Float[Array, ""]
+    u_max: Float[Array, ""]
+    agent_radius: Float[Array, ""]
+    n_lanes: int = eqx.field(static=True)
+    horizon: int = eqx.field(static=True)
+
+    @property
+    def n_cars(self) -> int:
+        return self.headings.shape[0]
+
+
+def street_scene(cfg: StreetCrossing) -> Scene:
+    """Build the :class:`Scene` of a validated :class:`StreetCrossing` (not jittable)."""
+    validate_street_crossing(cfg)
+    n, L = int(cfg.cars_per_lane), float(cfg.cars_per_lane) * float(cfg.car_gap)
+    heads, vels, base, lane, dirs = [], [], [], [], []
+    for i, (y, d) in enumerate(zip(cfg.lane_y, cfg.lane_direction)):
+        for k in range(n):
+            heads.append(0.0 if d == 1 else math.pi)
+            vels.append([d * float(cfg.car_speed), 0.0])
+            base.append([-0.5 * L + (k + 0.5) * float(cfg.car_gap), float(y)])
+            lane.append(i)
+            dirs.append(float(d))
+    f32 = jnp.float32
+    return Scene(
+        car_shape=Rectangle(*cfg.car_size), goal_shape=Rectangle(*cfg.goal_size),
+        goal_position=jnp.asarray(cfg.goal, f32), start=jnp.asarray(cfg.start, f32),
+        headings=jnp.asarray(heads, f32), velocities=jnp.asarray(vels, f32),
+        base_positions=jnp.asarray(base, f32), lane=jnp.asarray(lane, jnp.int32),
+        direction=jnp.asarray(dirs, f32), street_length=f32(L), car_gap=f32(cfg.car_gap),
+        car_jitter=f32(cfg.car_jitter), dt=f32(cfg.dt), u_max=f32(cfg.u_max),
+        agent_radius=f32(cfg.agent_radius), n_lanes=len(cfg.lane_y), horizon=int(cfg.horizon))
+
+
+def element_specs(scene: Scene, goal_primitive, car_primitive) -> list[ElementSpec]:
+    """The scene as composer elements: the goal, then every car (the same car primitive,
+    heading pi in the lanes driving -x). Raises ``ValueError`` if a primitive's
+    trained motion does not match the car's (see :class:`ElementSpec`)."""
+    specs = [ElementSpec(goal_primitive, position=np.asarray(scene.goal_position), heading=0.0,
+                         velocity=(0.0, 0.0), role="goal", name="goal")]
+    pos = np.asarray(scene.base_positions)
+    for j in range(scene.n_cars):
+        specs.append(ElementSpec(car_primitive, position=pos[j], heading=float(scene.headings[j]),
+                                 velocity=np.asarray(scene.velocities[j]), role="obstacle",
+                                 name=f"car {j} (lane {int(scene.lane[j])})"))
+    return specs
+
+
+# ----------------------------------------------------------------------------- world motion
+def _wrap(x, L):
+    return jnp.mod(x + 0.5 * L, L) - 0.5 * L
+
+
+def initial_cars(scene: Scene, key: PRNGKeyArray) -> Float[Array, "J 2"]:
+    """Car positions at t = 0 for one seed: a U(0, gap) phase per lane and a
+    U(-jitter, jitter) shift per car, along each car's direction; (J, 2)."""
+    k1, k2 = jax.random.split(key)
+    phase = jax.random.uniform(k1, (scene.n_lanes,), minval=0.0, maxval=scene.car_gap)
+    jit = jax.random.uniform(k2, (scene.n_cars,), minval=-scene.car_jitter, maxval=scene.car_jitter)
+    shift = scene.direction * (phase[scene.lane] + jit)
+    x = _wrap(scene.base_positions[:, 0] + shift, scene.street_length)
+    return scene.base_positions.at[:, 0].set(x)
+
+
+def car_positions(scene: Scene, cars0: Float[Array, "J 2"], t) -> Float[Array, "J 2"]:
+    """True car positions at time ``t``: constant velocities, wrapped along x; (J, 2)."""
+    p = cars0 + t * scene.velocities
+    return p.at[:, 0].set(_wrap(p[:, 0], scene.street_length))
+
+
+def clearance(scene: Scene, agent_pos: Float[Array, " 2"], cars: Float[Array, "J 2"]) -> Float[Array, ""]:
+    """Gap between the agent's disc and the nearest car, ``min_j sdf_j - agent_radius``
+    (<= 0: collision)."""
+    x = to_element_frame(agent_pos, cars, scene.headings)
+    return jnp.min(scene.car_shape.sdf(x)) - scene.agent_radius
+
+
+# ----------------------------------------------------------------------------- rollouts
+class Episode(NamedTuple):
+    """One closed-loop episode (leading axis: seeds, under :func:`rollout_batch`).
+
+    Attributes:
+        agent: (T+1, 2) agent positions (frozen after termination).
+        cars: (T+1, J, 2) true car positions.
+        u: (T, 2) inputs (0 after termination).
+        h: (T, J) the controller's own safety values ``h_j`` at step k.
+        active: (T, J) the controller's active obstacles at step k.
+        feasible: (T,) QP feasibility at step k.
+        clearance: (T+1,) ``min_j sdf_j - agent_radius``.
+        alive: (T,) bool, step k was taken (the episode had not ended before it).
+        status: () 0 timeout, 1 success, 2 collision.
+        steps: () steps taken until termination (T on timeout).
+    """
+
+    agent: Float[Array, "T1 2"]
+    cars: Float[Array, "T1 J 2"]
+    u: Float[Array, "T 2"]
+    h: Float[Array, "T J"]
+    active: Bool[Array, "T J"]
+    feasible: Bool[Array, " T"]
+    clearance: Float[Array, " T1"]
+    alive: Bool[Array, " T"]
+    status: Int[Array, ""]
+    steps: Int[Array, ""]
+
+
+def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
+    """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
+
+    The controller sees the agent position and the cars' current positions only.
+    The agent moves exactly (single integrator, zero-order hold); a collision or
+    reaching the goal square (agent centre inside) ends the episode, a collision
+    taking precedence when both happen in the same step.
+    """
+    cars0 = initial_cars(scene, key)
+    dt = scene.dt
+
+    def body(carry, k):
+        pos, status, steps = carry
+        t = k.astype(jnp.float32) * dt
+        cars = car_positions(scene, cars0, t)
+        u, info = controller.step(pos, cars)
+        running = status == RUNNING
+        u = jnp.where(running, u, 0.0)
+        new_pos = pos + dt * u
+        cars_next = car_positions(scene, cars0, t + dt)
+        clear = clearance(scene, new_pos, cars_next)
+        reached = scene.goal_shape.sdf(new_pos - scene.goal_position) <= 0.0
+        outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
+        new_status = jnp.where(running, outcome, status)
+        steps = jnp.where(running, k + 1, steps)
+        rec = (new_pos, cars_next, u, info.h, info.active, info.feasible, clear, running)
+        return (new_pos, new_status, steps), rec
+
+    init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
+    (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
+    pos, cars, u, h, active, feas, clear, alive = rec
+    return Episode(
+        agent=jnp.concatenate([scene.start[None], pos]),
+        cars=jnp.concatenate([cars0[None], cars]),
+        u=u, h=h, active=active, feasible=feas,
+        clearance=jnp.concatenate([clearance(scene, scene.start, cars0)[None], clear]),
+        alive=alive, status=status, steps=steps)
+
+
+@eqx.filter_jit
+def rollout_batch(scene: Scene, controller, keys: PRNGKeyArray) -> Episode:
+    """:func:`rollout` vmapped over a batch of keys (one per seed); jitted."""
+    return jax.vmap(lambda k: rollout(scene, controller, k))(keys)
+
+
+# ----------------------------------------------------------------------------- metrics
+def cbf_violations(ep: Episode, c: np.ndarray, dt: float, tol: float) -> np.ndarray:
+    """Per step, whether the discrete CBF condition failed; (B, T-1) bool.
+
+    Step ``k`` (with step ``k+1`` also taken) fails when some obstacle ``j``
+    active at both ``k`` and ``k+1`` has ``h_{k+1} < (1 - c_j dt) h_k - tol``: the
+    forward-Euler form of ``hdot >= -c h``, on the controller's own ``h``.
+    """
+    h, a, alive = np.asarray(ep.h), np.asarray(ep.active), np.asarray(ep.alive)
+    both = a[:, :-1] & a[:, 1:] & alive[:, 1:, None]
+    bad = h[:, 1:] < (1.0 - np.asarray(c) * dt) * h[:, :-1] - tol
+    return np.any(both & bad, axis=-1) & alive[:, 1:]
+
+
+def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[str, Any]:
+    """Success / collision / timeout rates and safety statistics of a batch of episodes.
+
+    Keys: episodes, success_rate, collision_rate, timeout_rate, min_clearance
+    (smallest agent-car gap over all episodes and steps), mean_min_clearance
+    (mean over episodes of each episode's smallest gap), mean_steps_to_goal
+    (successful episodes; None if none), cbf_violation_rate (see
+    :func:`cbf_violations`; over steps whose successor was taken), cbf_tol,
+    infeasible_rate (QP reported infeasible, over steps taken).
+    """
+    status = np.asarray(ep.status)
+    B = status.shape[0]
+    alive = np.asarray(ep.alive)
+    # clearance index k+1 belongs to step k; index 0 is the start
+    clear = np.asarray(ep.clearance)
+    mask = np.concatenate([np.ones((B, 1), bool), alive], axis=1)
+    cl = np.where(mask, clear, np.inf)
+    per_ep = cl.min(axis=1)
+    succ = status == SUCCESS
+    viol = cbf_violations(ep, c, dt, cbf_tol)
+    n_pairs = int(alive[:, 1:].sum())
+    feas = np.asarray(ep.feasible)
+    steps = np.asarray(ep.steps)
+    return {
+        "episodes": int(B),
+        "success_rate": float(succ.mean()),
+        "collision_rate": float((status == COLLISION).mean()),
+        "timeout_rate": float((status == RUNNING).mean()),
+        "min_clearance": float(per_ep.min()),
+        "mean_min_clearance": float(per_ep.mean()),
+        "mean_steps_to_goal": float(steps[succ].mean()) if succ.any() else None,
+        "cbf_violation_rate": float(viol.sum() / max(n_pairs, 1)),
+        "cbf_tol": float(cbf_tol),
+        "infeasible_rate": float((~feas & alive).sum() / max(int(alive.sum()), 1)),
+    }
+
+
+def time_step_us(controller, agent_pos, cars, n: int = 500, warmup: int = 5) -> dict[str, float]:
+    """Wall time of one jitted ``controller.step`` call (microseconds): p50 and p99 over
+    ``n`` calls, each synchronised with ``block_until_ready``."""
+    dyn, static = eqx.partition(controller, eqx.is_array)
+    f = jax.jit(lambda d, a, e: eqx.combine(d, static).step(a, e))
+    agent_pos, cars = jnp.asarray(agent_pos, jnp.float32), jnp.asarray(cars, jnp.float32)
+    for _ in range(warmup):
+        jax.block_until_ready(f(dyn, agent_pos, cars))
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(dyn, agent_pos, cars))
+        ts[i] = time.perf_counter() - t0
+    ts *= 1e6
+    return {"p50": float(np.median(ts)), "p99": float(np.percentile(ts, 99)),
+            "mean": float(ts.mean()), "n": int(n)}

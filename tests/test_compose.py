@@ -1,0 +1,343 @@
+"""The composer (Eq. (11)-(12) of MATH.md), frames, gating, scenarios and the oracle.
+
+Primitives here are *exact*: a real ``Primitive`` whose model returns the
+closed-form V and u* of MATH.md section 4 (Eq. (8) static, Eq. (9) moving), so
+that forward invariance of the safe set is a theorem the closed loop must
+reproduce, not a property of a fit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax import compose as Cm
+from hjb_jax import reference as ref
+from hjb_jax import scenarios as S
+from hjb_jax.baselines.oracle import make_oracle
+from hjb_jax.cost import Cost
+from hjb_jax.geometry import make_shape
+from hjb_jax.primitive import Primitive
+
+CAR_V = (0.8, 0.0)
+step = jax.jit(Cm.compose_step)
+
+
+class ExactModel(eqx.Module):
+    """V and u* of Eq. (8) (static) or Eq. (9) (moving, lambda = 0)."""
+
+    shape: eqx.Module
+    velocity: jax.Array
+    q: jax.Array
+    discount: jax.Array
+    static_element: bool = eqx.field(static=True, default=True)
+
+    def _vu(self, x):
+        if self.static_element:
+            return ref.exact_static(self.shape, self.q, self.discount, x)
+        return ref.exact_moving(self.shape, self.velocity, self.q, x)
+
+    def value(self, x):
+        return self._vu(x)[0]
+
+    def policy(self, x):
+        return self._vu(x)[1]
+
+
+class ConstModel(eqx.Module):
+    """A broken "learned" model: constant V (possibly negative) and u*."""
+
+    V: float
+    u: tuple
+
+    def value(self, x):
+        return jnp.full(x.shape[:1], self.V, jnp.float32)
+
+    def policy(self, x):
+        return jnp.broadcast_to(jnp.asarray(self.u, jnp.float32), x.shape)
+
+
+def exact_primitive(width, height, velocity=(0.0, 0.0), q=0.5, discount=0.0, domain_radius=5.5,
+                    kind="element"):
+    shape = make_shape("rectangle", width=width, height=height)
+    v = jnp.asarray(velocity, jnp.float32)
+    model = ExactModel(shape, v, jnp.float32(q), jnp.float32(discount),
+                       static_element=not np.any(np.asarray(velocity)))
+    return Primitive(model=model, shape=shape, velocity=v, cost=Cost(q), discount=jnp.float32(discount),
+                     domain_radius=jnp.float32(domain_radius), u_max=jnp.float32(1.0), kind=kind)
+
+
+@pytest.fixture(scope="module")
+def car():
+    return exact_primitive(4.0, 2.0, CAR_V, kind="obstacle")
+
+
+@pytest.fixture(scope="module")
+def goal():
+    return exact_primitive(2.0, 2.0, kind="goal")
+
+
+def goal_spec(goal, at=(0.0, 10.0)):
+    return Cm.ElementSpec(goal, position=at, role="goal")
+
+
+def car_spec(car, at=(0.0, 0.0), direction=1, c=None):
+    return Cm.ElementSpec(car, position=at, heading=0.0 if direction == 1 else math.pi,
+                          velocity=(direction * 0.8, 0.0), c=c)
+
+
+# ----------------------------------------------------------------------------- Eq. (10)-(11)
+def test_eq11_row_is_the_cbf_condition_general_R_uc():
+    """b - a.u = (c/p) h V^{1-p} + Vdot(u) for every u, with Vdot = grad V . (f + u) and
+    (V, u*) satisfying the HJB (Eq. (4)-(5)) for a general R and u_c (by hand)."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(2, 2))
+    R = A @ A.T + 0.5 * np.eye(2)
+    u_c, gradV, f = rng.normal(size=2), rng.normal(size=2), rng.normal(size=2)
+    q, lam, c, p, V_min = 0.7, 0.3, 1.7, 0.6, 0.2
+    u_star = u_c - np.linalg.solve(R, gradV)  # Eq. (5) with g = I
+    C = 0.5 * (u_star - u_c) @ R @ (u_star - u_c) + q
+    # the HJB min_u A = 0 fixes V = (C + grad V . (f + u*)) / lambda; pick f so that V = 2
+    f = f - (f @ gradV) * gradV / (gradV @ gradV)
+    f = f + gradV * (2.0 * lam - C - gradV @ u_star) / (gradV @ gradV)
+    V = (C + gradV @ (f + u_star)) / lam
+    assert V == pytest.approx(2.0)
+    prim = SimpleNamespace(cost=Cost(q, R, u_c), discount=jnp.float32(lam))
+    a, b, h = Cm.cbf_row(jnp.asarray([V], jnp.float32), jnp.asarray([u_star], jnp.float32), prim,
+                         jnp.float32(c), p, V_min)
+    assert float(h[0]) == pytest.approx(V**p - V_min, rel=1e-5)
+    for u in rng.normal(size=(5, 2)):
+        lhs = float(b[0] - a[0] @ u)
+        want = (c / p) * (V**p - V_min) * V ** (1 - p) + gradV @ (f + u)
+        assert lhs == pytest.approx(want, rel=1e-4, abs=1e-4)
+
+
+def _chase(composer, agent0, dt=0.01, steps=300):
+    """Closed loop against one car at the origin driving +x at 0.8 (true motion)."""
+    v = jnp.asarray(CAR_V)
+
+    def body(pos, k):
+        car_pos = (k * dt * v)[None]
+        u, info = Cm.compose_step(composer, pos, car_pos)
+        row = info.G[0] @ u - info.rhs[0]
+        return pos + dt * u, (info.V[0], row / jnp.maximum(jnp.linalg.norm(info.G[0]), 1e-9),
+                              info.feasible, info.active[0])
+
+    _, out = jax.lax.scan(body, jnp.asarray(agent0, jnp.float32), jnp.arange(steps))
+    return [np.asarray(o) for o in out]
+
+
+@pytest.mark.parametrize("p", [1.0, 0.5])
+def test_corrected_sign_keeps_V_above_V_min(car, goal, p):
+    """Agent ahead of an oncoming car, goal behind the car: the goal pulls the agent into
+    the car. With exact V, the corrected Eq. (11) holds at every step and V never drops
+    below the safe level V_min^{1/p}; the constraint does bind."""
+    V_min = 0.5**p  # safe set V >= 0.5
+    comp = Cm.make_composer([goal_spec(goal, (-20.0, 0.3)), car_spec(car)], p=p, c=1.0, V_min=V_min,
+                            domain_margin=0.0, pullback=0.9)
+    V, row, feas, active = _chase(comp, (4.5, 0.3))
+    assert active.all() and feas.all()
+    assert row.max() <= 1e-4
+    assert V.min() >= 0.5 - 5e-3
+    assert V.min() <= 0.5 + 0.05  # it was pushed to the boundary of the safe set
+
+
+def test_paper_sign_violates(car, goal):
+    """The same chase with the paper's printed minus sign lets V fall well below V_min
+    (ahead of a moving car 1/2 |u*|^2 - q < 0, so the misprint loosens the constraint)."""
+    comp = Cm.make_composer([goal_spec(goal, (-20.0, 0.3)), car_spec(car)], p=1.0, c=1.0,
+                            V_min=0.5, domain_margin=0.0, pullback=0.9, sign=-1)
+    V, *_ = _chase(comp, (4.5, 0.3))
+    assert V.min() < 0.5 - 0.2
+
+
+# ----------------------------------------------------------------------------- frames, gating
+def test_rotated_by_pi_is_the_mirrored_state(car, goal):
+    pj, agent = jnp.asarray([2.0, 3.0]), jnp.asarray([5.0, 3.5])
+    comp = Cm.make_composer([goal_spec(goal), car_spec(car, tuple(pj.tolist()), direction=-1)],
+                            V_min=0.0, domain_margin=0.0)
+    _, info = step(comp, agent, pj[None])
+    xm = -(agent - pj)[None]  # Rot(pi)^T d = -d
+    V, us = car.value(xm), car.policy(xm)
+    np.testing.assert_allclose(info.V, V, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(info.G[0], -us[0], rtol=1e-5, atol=1e-5)  # Rot(pi) u*
+    _, b, _ = Cm.cbf_row(V, us, car, jnp.ones(1), 1.0, 0.0)
+    np.testing.assert_allclose(info.rhs, b, rtol=1e-5, atol=1e-5)
+
+
+def test_general_heading_and_physical_direction(car, goal):
+    th = 0.7
+    c, s = math.cos(th), math.sin(th)
+    pj, d = np.array([1.0, -2.0]), np.array([1.5, 2.0])
+    spec = Cm.ElementSpec(car, position=pj, heading=th, velocity=(0.8 * c, 0.8 * s))
+    comp = Cm.make_composer([goal_spec(goal), spec])
+    _, info = step(comp, jnp.asarray(pj + d), jnp.asarray(pj)[None])
+    x = np.array([[c * d[0] + s * d[1], -s * d[0] + c * d[1]]])
+    np.testing.assert_allclose(info.V, car.value(jnp.asarray(x, jnp.float32)), rtol=1e-5)
+    # A +x primitive standing for a car driving -x: V is smaller ahead of it (its -x side).
+    comp = Cm.make_composer([goal_spec(goal), car_spec(car, direction=-1)])
+    V_ahead = step(comp, jnp.asarray([-3.5, 0.0]), jnp.zeros((1, 2)))[1].V[0]
+    V_behind = step(comp, jnp.asarray([3.5, 0.0]), jnp.zeros((1, 2)))[1].V[0]
+    assert float(V_ahead) < 0.5 * float(V_behind)
+
+
+def test_domain_gating(car, goal):
+    comp = Cm.make_composer([goal_spec(goal), car_spec(car)], domain_margin=1.0, V_min=0.5)
+    far = jnp.asarray([0.0, 5.0])  # |x| = 5.0 > 5.5 - 1.0
+    u, info = step(comp, far, jnp.zeros((1, 2)))
+    assert not bool(info.active[0])
+    assert np.all(np.asarray(info.G) == 0) and float(info.rhs[0]) == 1.0 and float(info.V[0]) == 0
+    np.testing.assert_allclose(u, info.u_goal, atol=1e-6)  # unconstrained: u = u_g (|u_g| = 1)
+    comp0 = Cm.make_composer([goal_spec(goal), car_spec(car)], domain_margin=0.0, V_min=0.5)
+    assert bool(step(comp0, far, jnp.zeros((1, 2)))[1].active[0])
+    near = jnp.asarray([0.0, 1.5])
+    assert bool(step(comp, near, jnp.zeros((1, 2)))[1].active[0])
+
+
+def test_goal_pull_back_any_distance(goal):
+    """The goal primitive is read on its domain along the same ray: from 8 m or 80 m away
+    u_g points at the goal with the primitive's speed sqrt(2q) = 1."""
+    for dist in (8.0, 80.0):
+        comp = Cm.make_composer([goal_spec(goal, (0.0, dist))], pullback=0.9)
+        u, info = step(comp, jnp.zeros(2), jnp.zeros((0, 2)))
+        np.testing.assert_allclose(info.u_goal, [0.0, 1.0], atol=1e-5)
+        np.testing.assert_allclose(u, [0.0, 1.0], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- robustness
+def test_infeasible_scene_reports_and_stays_finite(car, goal):
+    """Head-on between two cars 0.5 m from each front with a high V_min: no input keeps
+    both safe. The QP says so and returns a finite, bounded u."""
+    specs = [goal_spec(goal, (0.0, 10.0)), car_spec(car, (-2.5, 0.0), 1), car_spec(car, (2.5, 0.0), -1)]
+    comp = Cm.make_composer(specs, p=0.5, c=1.0, V_min=1.0)
+    u, info = step(comp, jnp.zeros(2), jnp.asarray([[-2.5, 0.0], [2.5, 0.0]]))
+    assert not bool(info.feasible)
+    assert np.all(np.isfinite(u)) and float(jnp.linalg.norm(u)) <= 1.0 + 1e-5
+    # Inside a car (exact V = 0) and a model with V < 0: floored, never NaN.
+    u, info = step(comp, jnp.asarray([-2.5, 0.2]), jnp.asarray([[-2.5, 0.0], [2.5, 0.0]]))
+    assert np.all(np.isfinite(u)) and not bool(info.feasible)
+    bad = eqx.tree_at(lambda t: t.model, car, ConstModel(-0.3, (0.5, 0.0)))
+    comp = Cm.make_composer([goal_spec(goal), car_spec(bad)], p=0.5, V_min=0.2)
+    u, info = step(comp, jnp.asarray([1.0, 1.5]), jnp.zeros((1, 2)))
+    for leaf in jax.tree.leaves((u, info)):
+        assert np.all(np.isfinite(np.asarray(leaf, float)))
+
+
+def test_vmap_over_scenes_equals_loop(car, goal):
+    scene = S.street_scene(S.StreetCrossing(cars_per_lane=1, car_gap=20.0))
+    comp = Cm.make_composer(S.element_specs(scene, goal, car), p=0.7, c=1.5, V_min=0.4)
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    cars = jax.vmap(lambda k: S.initial_cars(scene, k))(keys)
+    agents = jax.random.uniform(keys[0], (5, 2), minval=-2.0, maxval=6.0)
+    goals = jax.random.uniform(keys[1], (5, 2), minval=5.0, maxval=12.0)
+    ub, ib = jax.jit(jax.vmap(Cm.compose_step, in_axes=(None, 0, 0, 0)))(comp, agents, cars, goals)
+    for i in range(5):
+        u, info = step(comp, agents[i], cars[i], goals[i])
+        np.testing.assert_allclose(ub[i], u, rtol=1e-5, atol=1e-6)
+        for a, b in zip(jax.tree.leaves(info), jax.tree.leaves(ib)):
+            np.testing.assert_allclose(np.asarray(b[i], float), np.asarray(a, float), rtol=1e-5,
+                                       atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- validation
+def test_mismatched_motion_is_refused(car, goal):
+    with pytest.raises(ValueError, match=r"trained moving at \[0.8, 0.0\].*heading=3.14159"):
+        Cm.ElementSpec(car, velocity=(-0.8, 0.0), heading=0.0)
+    Cm.ElementSpec(car, velocity=(-0.8, 0.0), heading=math.pi)  # the opposite lane: fine
+    with pytest.raises(ValueError, match="speeds differ"):
+        Cm.ElementSpec(car, velocity=(1.2, 0.0))
+    with pytest.raises(ValueError, match="trained moving"):
+        Cm.ElementSpec(car, velocity=(0.0, 0.0))  # a parked car is another element
+    with pytest.raises(ValueError, match="trained moving"):
+        Cm.ElementSpec(goal, velocity=(0.0, 0.5), role="goal")
+    with pytest.raises(ValueError, match="exactly one goal"):
+        Cm.make_composer([car_spec(car)])
+    with pytest.raises(ValueError, match="p must be"):
+        Cm.make_composer([goal_spec(goal), car_spec(car)], p=1.5)
+    with pytest.raises(ValueError, match="one value per obstacle"):
+        Cm.make_composer([goal_spec(goal), car_spec(car)], c=[1.0, 2.0])
+    scene = S.street_scene(S.StreetCrossing(car_speed=0.5))
+    with pytest.raises(ValueError, match="speeds differ"):
+        S.element_specs(scene, goal, car)
+
+
+# ----------------------------------------------------------------------------- scenarios
+def test_cbf_violation_metric_by_hand():
+    h = np.array([[[1.0], [0.95], [0.80], [0.7]]])  # c dt = 0.1: bounds 0.9, 0.855, 0.72
+    ep = S.Episode(agent=np.zeros((1, 5, 2)), cars=np.zeros((1, 5, 1, 2)), u=np.zeros((1, 4, 2)),
+                   h=h, active=np.ones((1, 4, 1), bool), feasible=np.array([[1, 1, 0, 1]], bool),
+                   clearance=np.array([[1.0, 0.5, 0.3, 0.4, 0.2]]), alive=np.ones((1, 4), bool),
+                   status=np.array([1]), steps=np.array([4]))
+    m = S.episode_metrics(ep, c=np.array([1.0]), dt=0.1, cbf_tol=0.01)
+    assert m["cbf_violation_rate"] == pytest.approx(2 / 3)  # steps 1 and 2 fail
+    assert m["infeasible_rate"] == pytest.approx(0.25)
+    assert m["min_clearance"] == pytest.approx(0.2) and m["success_rate"] == 1.0
+    assert m["mean_steps_to_goal"] == 4.0
+
+
+def test_street_crossing_oracle_and_exact_composer(car, goal):
+    """Both controllers on the default street crossing: every episode reaches the goal
+    without collision; the traffic really is in the way (the agent waits)."""
+    cfg = S.StreetCrossing(horizon=250)
+    scene = S.street_scene(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    orc = make_oracle(scene, c=1.0)
+    ep = S.rollout_batch(scene, orc, keys)
+    m = S.episode_metrics(ep, np.asarray(orc.c), cfg.dt)
+    assert m["collision_rate"] == 0.0 and m["success_rate"] == 1.0
+    comp = Cm.make_composer(S.element_specs(scene, goal, car), p=1.0, c=1.0, V_min=0.5)
+    ep = S.rollout_batch(scene, comp, keys)
+    m = S.episode_metrics(ep, np.asarray(comp.c), cfg.dt)
+    assert m["collision_rate"] == 0.0 and m["success_rate"] == 1.0
+    assert m["min_clearance"] > 0.1
+    assert m["mean_steps_to_goal"] > 105  # a straight 9 m dash would take 90 steps
+    # the true car motion is simulated: cars move at 0.8 and wrap at L = 40
+    d = np.asarray(ep.cars[0, 10] - ep.cars[0, 0])
+    np.testing.assert_allclose(np.abs(np.where(np.abs(d[:, 0]) > 20, 40 - np.abs(d[:, 0]),
+                                               d[:, 0])), 0.8, atol=1e-4)
+
+
+def test_scenario_config_errors():
+    from hjb_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="lane_direction"):
+        S.street_scene(S.StreetCrossing(lane_direction=[1]))
+    with pytest.raises(ConfigError, match="car_gap"):
+        S.street_scene(S.StreetCrossing(car_gap=4.5))
+
+
+def test_cli_one_line_errors(tmp_path):
+    cmd = [sys.executable, "-m", "hjb_jax.cli.compose", f"out_dir={tmp_path}"]
+    for extra, msg in ((["controller=learned"], "needs goal=DIR"),
+                       (["controller=oracle", "bogus=1"], "bogus"),
+                       (["controller=oracle", "scenario.car_gap=3"], "car_gap"),
+                       (["goal=/nonexistent", "obstacle=/nonexistent"], "not a primitive")):
+        r = subprocess.run(cmd + extra, capture_output=True, text=True, timeout=120, check=False)
+        err = [ln for ln in r.stderr.splitlines() if ln.strip() and "INFO" not in ln]
+        assert r.returncode == 2, r.stderr
+        assert len(err) == 1 and err[0].startswith("error:") and msg in err[0], r.stderr
+
+
+def test_cli_run_writes_metrics_and_figures(tmp_path):
+    from hjb_jax.cli.compose import ComposeConfig, run
+
+    cfg = ComposeConfig(controller="oracle", episodes=2, out_dir=str(tmp_path), gif_stride=20,
+                        timing_calls=20)
+    cfg.scenario.horizon = 60
+    m = run(cfg)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    for k in ("episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
+              "mean_steps_to_goal", "cbf_violation_rate", "infeasible_rate", "solve_us_median"):
+        assert k in saved
+    assert saved["episodes"] == 2 and m["solve_us_median"] > 0
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"snapshot_000.png", "snapshot_050.png", "snapshot_060.png", "episode.gif"} <= names

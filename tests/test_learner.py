@@ -1,0 +1,183 @@
+"""The element learner end to end (small budgets) and its transformations."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax import env as envlib
+from hjb_jax import geometry
+from hjb_jax import reference as ref
+from hjb_jax.cost import Cost
+from hjb_jax.dynamics import ElementDynamics
+from hjb_jax.primitive import PrimitiveLoadError, load_primitive
+
+
+def _params(w=4.0, h=2.0, v=(0.0, 0.0)):
+    return envlib.EnvParams(geometry.Rectangle(w, h), ElementDynamics(v), Cost(0.5), dt=0.1,
+                            domain_radius=5.5, u_bound=3.0, max_steps=100, near_fraction=0.3)
+
+
+def test_env_step_vmap_equals_loop_and_xdot_is_estimated():
+    p = _params(v=(0.8, 0.0))
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    states = jax.vmap(envlib.reset, (None, 0))(p, keys)
+    u = envlib.uniform_ball(jax.random.PRNGKey(1), 3.0, (64,))
+    nxt, tr = jax.vmap(envlib.step, (None, 0, 0))(p, states, u)
+    step = jax.jit(envlib.step)
+    for i in range(0, 64, 7):
+        s_i = jax.tree.map(lambda a: a[i], states)
+        n_i, t_i = step(p, s_i, u[i])
+        np.testing.assert_allclose(n_i.x, nxt.x[i], rtol=1e-6, atol=1e-6)
+        assert bool(t_i.terminated) == bool(tr.terminated[i])
+    # xdot is the finite difference of consecutive states (equals u - v for these dynamics)
+    free = ~np.asarray(tr.terminated)
+    np.testing.assert_allclose(np.asarray(tr.xdot)[free], (np.asarray(u) - [0.8, 0.0])[free],
+                               atol=1e-4)
+    # the terminal state of a contact lies on the boundary (event detection)
+    roll = envlib.flatten(envlib.rollout_explore(p, jax.random.PRNGKey(2), 256, 30))
+    term = np.asarray(roll.terminated)
+    assert term.sum() > 20
+    d = np.asarray(p.shape.sdf(roll.x_next[term]))
+    assert np.all(d <= 0) and np.all(d > -1e-4)
+
+
+def test_rollout_vmaps_over_element_parameters():
+    widths = jnp.array([2.0, 3.0, 4.0])
+    ps = jax.vmap(lambda w: _params(w=w))(widths)
+    f = jax.jit(lambda p: envlib.rollout_explore(p, jax.random.PRNGKey(3), 8, 5).x)
+    batched = jax.jit(jax.vmap(f))(ps)
+    for i, w in enumerate([2.0, 3.0, 4.0]):
+        np.testing.assert_allclose(batched[i], f(_params(w=w)), rtol=1e-6, atol=1e-6)
+
+
+def test_second_call_does_not_recompile():
+    traces = []
+
+    @eqx.filter_jit
+    def collect(p, key):
+        traces.append(1)
+        return envlib.rollout_explore(p, key, 16, 8).x
+
+    collect(_params(w=4.0), jax.random.PRNGKey(0))
+    collect(_params(w=3.0, v=(0.4, 0.0)), jax.random.PRNGKey(1))  # new sizes/speeds: traced
+    assert len(traces) == 1
+
+
+@pytest.fixture(scope="module")
+def static_run(small_cfg, tmp_path_factory):
+    from hjb_jax.pipeline import run
+
+    out = tmp_path_factory.mktemp("static")
+    cfg = small_cfg()
+    metrics = run(cfg, out)
+    return cfg, out, metrics
+
+
+def test_short_static_run_reaches_stated_accuracy(static_run):
+    """Small GP (spacing 0.7, 12k transitions) on the 4x2 rectangle, q=0.5, lambda=0.1.
+    Measured: V rel. RMSE about 0.05, cosine about 0.97. Bar: 0.08 / 0.95."""
+    _, out, m = static_run
+    assert m["reference"] == "exact_static"
+    assert m["value_rel_rmse"] <= 0.08, m
+    assert m["policy_cosine"] >= 0.95, m
+    saved = json.loads((out / "metrics.json").read_text())
+    for k in ("value_rel_rmse", "policy_cosine", "hjb_residual", "train_seconds", "env_steps"):
+        assert k in saved
+    for f in ("value.png", "policy.png", "setup.png", "primitive.json", "history.jsonl"):
+        assert not (out / f).exists() or (out / f).stat().st_size > 0
+
+
+def test_learned_value_is_nonnegative_and_zero_on_contact(static_run):
+    cfg, out, _ = static_run
+    prim = load_primitive(out)
+    shape = prim.shape
+    grid = ref.evaluation_grid(shape, 5.0, 0.1, margin=0.0)
+    V = np.asarray(prim.value(grid))
+    assert V.min() >= -0.05, V.min()  # measured -0.03 (at the boundary; max V is about 4)
+    bpts = shape.boundary_points(200)
+    Vb = np.asarray(prim.value(bpts))
+    # measured: mean |V| 0.02, max 0.10 (at the corners, where a smooth model rounds the kink)
+    assert np.mean(np.abs(Vb)) <= 0.04, np.mean(np.abs(Vb))
+    assert np.max(np.abs(Vb)) <= 0.2, np.max(np.abs(Vb))
+    # and it is a real value function: far points cost more
+    assert np.percentile(V, 95) > 2.0
+
+
+def test_primitive_round_trip_is_exact_and_jittable(static_run):
+    _, out, _ = static_run
+    prim = load_primitive(out)
+    x = jnp.array([[3.0, 0.5], [-4.0, -1.0], [0.0, 2.5]])
+    v1 = jax.jit(lambda y: prim.value(y))(x)
+    u1 = eqx.filter_jit(lambda p, y: p.policy(y))(prim, x)
+    assert v1.shape == (3,) and u1.shape == (3, 2)
+    prim2 = load_primitive(out)
+    np.testing.assert_allclose(prim2.value(x), v1, rtol=2e-3, atol=2e-3)  # jit vs eager, float32
+    assert float(prim.discount) == pytest.approx(0.1)
+    assert prim.motion == {"velocity": [0.0, 0.0]}
+
+
+def test_corrupted_or_wrong_version_primitive_is_refused(static_run, tmp_path):
+    import shutil
+
+    _, out, _ = static_run
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    meta = json.loads((bad / "primitive.json").read_text())
+    meta["format_version"] = 99
+    (bad / "primitive.json").write_text(json.dumps(meta))
+    with pytest.raises(PrimitiveLoadError, match="format_version"):
+        load_primitive(bad)
+    (bad / "primitive.json").write_text("{not json")
+    with pytest.raises(PrimitiveLoadError, match="corrupted"):
+        load_primitive(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(out, bad)
+    for f in (bad / "model").rglob("*"):
+        if f.is_file() and f.stat().st_size > 100:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    with pytest.raises(PrimitiveLoadError):
+        load_primitive(bad)
+    with pytest.raises(PrimitiveLoadError, match="not a primitive"):
+        load_primitive(tmp_path / "nowhere")
+
+
+def test_small_moving_case_gets_the_drift(small_cfg, tmp_path):
+    """The car at 0.8 along +x, lambda = 0, small GP: against Eq. (9).
+    Measured about 0.06 / 0.95; bar 0.12 / 0.92. V must be lower ahead than behind."""
+    from hjb_jax.pipeline import run
+
+    cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0})
+    m = run(cfg, tmp_path)
+    assert m["reference"] == "exact_moving"
+    assert m["value_rel_rmse"] <= 0.12, m
+    assert m["policy_cosine"] >= 0.92, m
+    prim = load_primitive(tmp_path)
+    ahead, behind = np.asarray(prim.value(jnp.array([[3.5, 0.0], [-3.5, 0.0]])))
+    assert ahead < behind
+    Vr, _ = ref.exact_moving(prim.shape, jnp.array([0.8, 0.0]), 0.5, jnp.array([[3.5, 0.0], [-3.5, 0.0]]))
+    np.testing.assert_allclose([ahead, behind], np.asarray(Vr), rtol=0.15)
+
+
+def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):
+    cases = [
+        (["element.width=-1"], "element.width"),
+        (["u_max=0"], "u_max"),
+        (["discount=-0.1"], "discount"),
+        (["element=polygon", "element.vertices=[[0,0],[1,0]]"], "element.vertices"),
+        (["element.widht=3"], "widht"),
+        (["cost.q=nan"], "cost.q"),
+    ]
+    for over, needle in cases:
+        r = subprocess.run([sys.executable, "-m", "hjb_jax.train", f"out_dir={tmp_path}/x", *over],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0, over
+        assert needle in r.stderr, (over, r.stderr[-2000:])
+        assert "Traceback" not in r.stderr, (over, r.stderr[-2000:])
