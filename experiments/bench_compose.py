@@ -7,7 +7,9 @@ size (529 base points; the timing does not depend on the weights). Reports the
 full step (8 obstacles by default: 2 lanes x 4 cars), and its parts: the GP
 evaluations of all obstacles and the goal, and ``qcqp.solve`` alone, each as
 the median and 99th percentile of ``--n`` calls synchronised with
-``block_until_ready``, plus the oracle's step for comparison. Two jit styles:
+``block_until_ready`` and interleaved in rounds with the others (this machine is
+shared: a burst of load then hits every variant alike), plus the oracle's step
+for comparison. Two jit styles:
 ``args`` (the composer's arrays are jit arguments, as in ``hjb-compose``) and
 ``const`` (closed over, as a deployed controller would be compiled).
 """
@@ -25,16 +27,34 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _time(f, *args, n: int, warmup: int = 20) -> dict[str, float]:
-    for _ in range(warmup):
-        jax.block_until_ready(f(*args))
-    ts = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts[i] = time.perf_counter() - t0
-    ts *= 1e6
-    return {"p50_us": round(float(np.median(ts)), 1), "p99_us": round(float(np.percentile(ts, 99)), 1)}
+def _time_all(fns: dict, n: int, rounds: int = 10, warmup: int = 20) -> dict[str, dict]:
+    """Time each ``name -> (f, args)`` over ``n`` calls in total, interleaved in ``rounds``
+    rounds (so that a burst of load on this shared machine hits all of them alike).
+    Wall p50 / p99 over all calls, the best round's p50, and the mean process CPU time."""
+    for f, args in fns.values():
+        for _ in range(warmup):
+            jax.block_until_ready(f(*args))
+    per = max(n // rounds, 1)
+    ts = {k: [] for k in fns}
+    cs = {k: [] for k in fns}
+    p50s = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, (f, args) in fns.items():
+            t_round = []
+            for _ in range(per):
+                c0, t0 = time.process_time(), time.perf_counter()
+                jax.block_until_ready(f(*args))
+                t_round.append(time.perf_counter() - t0)
+                cs[k].append(time.process_time() - c0)
+            ts[k] += t_round
+            p50s[k].append(np.median(t_round))
+    out = {}
+    for k in fns:
+        t = np.asarray(ts[k]) * 1e6
+        out[k] = {"p50_us": round(float(np.median(t)), 1), "p99_us": round(float(np.percentile(t, 99)), 1),
+                  "best_round_p50_us": round(float(np.min(p50s[k]) * 1e6), 1),
+                  "cpu_mean_us": round(float(np.mean(cs[k]) * 1e6), 1)}
+    return out
 
 
 def _untrained(kind: str, width: float, height: float, velocity):
@@ -87,33 +107,34 @@ def main(argv=None) -> dict:
 
     dyn, static = eqx.partition(comp, eqx.is_array)
     f_args = jax.jit(lambda d, p, e: Cm.compose_step(eqx.combine(d, static), p, e)[0])
-    out["step_args"] = _time(f_args, dyn, agent, cars, n=a.n)
     f_const = jax.jit(lambda p, e: Cm.compose_step(comp, p, e)[0])
-    out["step_const"] = _time(f_const, agent, cars, n=a.n)
     _, info = Cm.compose_step(comp, agent, cars)
     out["active_obstacles"] = int(np.asarray(info.active).sum())
-
     grp = comp.groups[0]
 
     def gp_only(d, p, e):
         c = eqx.combine(d, static)
         x = Cm.to_element_frame(p, e, grp.heading)
-        g = c.groups[0].primitive
-        return g.value(x), g.policy(x), c.goal.policy(p[None])
-    out["gp_evals"] = _time(jax.jit(gp_only), dyn, agent, cars, n=a.n)
-    G, h = info.G, info.rhs
+        return Cm._value_policy(c.groups[0].primitive, x), Cm._value_policy(c.goal, p[None])
+
     f_qp = jax.jit(lambda u, G, h: qcqp.solve(u, G, h, 1.0).u)
-    out["qcqp_solve"] = _time(f_qp, info.u_goal, G, h, n=a.n)
     orc = make_oracle(scene, c=1.0)
     od, ost = eqx.partition(orc, eqx.is_array)
     f_or = jax.jit(lambda d, p, e: eqx.combine(d, ost).step(p, e)[0])
-    out["oracle_step"] = _time(f_or, od, agent, cars, n=a.n)
     B = 256
     keys = jax.random.split(jax.random.PRNGKey(1), B)
     agents = jax.random.uniform(keys[0], (B, 2), minval=-3.0, maxval=8.0)
     carsB = jax.vmap(lambda k: S.initial_cars(scene, k))(keys)
     f_b = jax.jit(jax.vmap(lambda p, e: Cm.compose_step(comp, p, e)[0]))
-    tb = _time(f_b, agents, carsB, n=max(a.n // 10, 50))
+    res = _time_all({
+        "step_args": (f_args, (dyn, agent, cars)),
+        "step_const": (f_const, (agent, cars)),
+        "gp_evals": (jax.jit(gp_only), (dyn, agent, cars)),
+        "qcqp_solve": (f_qp, (info.u_goal, info.G, info.rhs)),
+        "oracle_step": (f_or, (od, agent, cars)),
+    }, n=a.n)
+    out.update(res)
+    tb = _time_all({"vmap256": (f_b, (agents, carsB))}, n=max(a.n // 20, 20))["vmap256"]
     out["vmap256_per_step_us"] = round(tb["p50_us"] / B, 2)
     out["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))

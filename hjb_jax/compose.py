@@ -39,7 +39,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from hjb_jax import qcqp
-from hjb_jax.models.gp import GPModel, rbf
+from hjb_jax.models.gp import GPModel
 from hjb_jax.primitive import Primitive
 
 __all__ = [
@@ -64,7 +64,7 @@ def rot(theta: Float[ArrayLike, ...]) -> Float[Array, "... 2 2"]:
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
-def to_element_frame(agent_pos: Float[ArrayLike, 2], positions: Float[ArrayLike, "n 2"],
+def to_element_frame(agent_pos: Float[ArrayLike, " 2"], positions: Float[ArrayLike, "n 2"],
                      heading: Float[ArrayLike, " n"]) -> Float[Array, "n 2"]:
     """``x_j = Rot(theta_j)^T (p_agent - p_j)`` for each element: (n, 2)."""
     R = rot(heading)
@@ -72,7 +72,7 @@ def to_element_frame(agent_pos: Float[ArrayLike, 2], positions: Float[ArrayLike,
     return jnp.einsum("nji,nj->ni", R, d)
 
 
-def pull_back(x: Float[Array, 2], radius: Float[ArrayLike, ""]) -> Float[Array, 2]:
+def pull_back(x: Float[Array, " 2"], radius: Float[ArrayLike, ""]) -> Float[Array, " 2"]:
     """``x`` moved onto the disc ``|x| <= radius`` along its own ray (MATH.md section 6)."""
     n = jnp.linalg.norm(x)
     return x * jnp.minimum(1.0, radius / jnp.maximum(n, 1e-12))
@@ -157,25 +157,43 @@ class ElementSpec:
 class GPMean(eqx.Module):
     """A GP primitive's posterior mean, Eq. (7), with ``K^{-1} mu`` precomputed.
 
-    Same ``value``/``policy`` as :class:`hjb_jax.models.gp.GPModel` (up to float
-    rounding), without the (n, n) matrix-vector products per call: the composer
-    evaluates every obstacle every control step.
+    Same ``value``/``policy`` as :class:`hjb_jax.models.gp.GPModel` up to float
+    rounding, but faster: the composer evaluates every obstacle every control
+    step. The (n, n) products ``K^{-1} mu`` are done once, V and u* share one
+    kernel evaluation, and squared distances are expanded as
+    ``|x|^2 + |b|^2 - 2 x.b`` (a matrix product; clipped at 0), which XLA runs
+    about twice as fast on CPU as the broadcast difference.
     """
 
     base: Float[Array, "n 2"]
     lengthscale: Float[Array, ""]
-    alpha_v: Float[Array, " n"]
-    alpha_u: Float[Array, "n 2"]
+    alpha: Float[Array, "n 3"]  # columns: K^{-1} mu_V, K^{-1} mu_u
+    base_sq: Float[Array, " n"]
 
     @classmethod
     def of(cls, m: GPModel) -> GPMean:
-        return cls(m.base, m.lengthscale, m.kinv @ m.mu_v, m.kinv @ m.mu_u)
+        alpha = m.kinv @ jnp.concatenate([m.mu_v[:, None], m.mu_u], axis=1)
+        return cls(m.base, m.lengthscale, alpha, jnp.sum(m.base * m.base, axis=1))
+
+    def value_policy(self, x: Float[Array, "N 2"]) -> tuple[Float[Array, " N"], Float[Array, "N 2"]]:
+        """``(V, u*)`` from one kernel evaluation."""
+        d2 = jnp.sum(x * x, axis=1)[:, None] + self.base_sq[None, :] - 2.0 * (x @ self.base.T)
+        k = jnp.exp(-0.5 * jnp.maximum(d2, 0.0) / self.lengthscale**2)
+        out = k @ self.alpha
+        return out[:, 0], out[:, 1:]
 
     def value(self, x: Float[Array, "N 2"]) -> Float[Array, " N"]:
-        return rbf(x, self.base, self.lengthscale) @ self.alpha_v
+        return self.value_policy(x)[0]
 
     def policy(self, x: Float[Array, "N 2"]) -> Float[Array, "N 2"]:
-        return rbf(x, self.base, self.lengthscale) @ self.alpha_u
+        return self.value_policy(x)[1]
+
+
+def _value_policy(prim: Primitive, x: Float[Array, "N 2"]):
+    """``(V (N,), u* (N, 2))``, sharing the kernel evaluation when the model allows it."""
+    if hasattr(prim.model, "value_policy"):
+        return prim.model.value_policy(x)
+    return prim.value(x), prim.policy(x)
 
 
 def _deployable(prim: Primitive) -> Primitive:
@@ -232,8 +250,8 @@ class Composer(eqx.Module):
     v_floor: float = eqx.field(static=True, default=1e-6)
     sign: int = eqx.field(static=True, default=1)
 
-    def step(self, agent_pos: Float[ArrayLike, 2], element_positions: Float[ArrayLike, "J 2"]
-             ) -> tuple[Float[Array, 2], ComposeInfo]:
+    def step(self, agent_pos: Float[ArrayLike, " 2"], element_positions: Float[ArrayLike, "J 2"]
+             ) -> tuple[Float[Array, " 2"], ComposeInfo]:
         """:func:`compose_step` as a method (the controller interface of ``scenarios``)."""
         return compose_step(self, agent_pos, element_positions)
 
@@ -358,17 +376,17 @@ def cbf_row(V: Float[Array, " n"], u_star: Float[Array, "n 2"], prim: Primitive,
     Vp = Vc**p
     h = Vp - V_min
     du = u_star - cost.u_c
-    a = du @ cost.R.T  # (R (u* - u_c))^T, R symmetric
+    a = du @ cost.R  # a . u = (u* - u_c)^T R u
     quad = 0.5 * jnp.einsum("ni,ij,nj->n", u_star, cost.R, u_star) - 0.5 * cost.u_c @ cost.R @ cost.u_c
     vdot0 = quad - cost.q + prim.discount * Vc  # Vdot at u = 0, Eq. (10)
     b = (c / p) * h * Vc ** (1.0 - p) + sign * vdot0
     return a, b, h
 
 
-def compose_step(composer: Composer, agent_pos: Float[ArrayLike, 2],
+def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
                  element_positions: Float[ArrayLike, "J 2"],
-                 goal_position: Float[ArrayLike, 2] | None = None
-                 ) -> tuple[Float[Array, 2], ComposeInfo]:
+                 goal_position: Float[ArrayLike, " 2"] | None = None
+                 ) -> tuple[Float[Array, " 2"], ComposeInfo]:
     """One step of the composed controller, Eq. (12) of MATH.md. Pure: jit and vmap it.
 
     Args:
@@ -392,8 +410,7 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, 2],
         idx = np.asarray(grp.index)
         prim = grp.primitive
         x = to_element_frame(agent_pos, pos[idx], grp.heading)  # (n, 2)
-        V = prim.value(x)
-        us = prim.policy(x)
+        V, us = _value_policy(prim, x)
         a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
                               composer.sign)
         a = jnp.einsum("nij,nj->ni", rot(grp.heading), a_loc)
@@ -407,7 +424,7 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, 2],
     gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
     xg = to_element_frame(agent_pos, gp[None], composer.goal_heading[None])[0]
     xg = pull_back(xg, composer.pullback * composer.goal.domain_radius)
-    u_goal = rot(composer.goal_heading) @ composer.goal.policy(xg[None])[0]
+    u_goal = rot(composer.goal_heading) @ _value_policy(composer.goal, xg[None])[1][0]
     u_goal = jnp.where(jnp.all(jnp.isfinite(u_goal)), u_goal, 0.0)
     sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
     info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,

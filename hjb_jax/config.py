@@ -81,7 +81,7 @@ class TrainerConfig:
     chunk: int = 50
     # maximal_subsolution
     ridge: float = 1e-3
-    qp_iters: int = 30
+    qp_iters: int = 50
     actor_iters: int = 8
     n_positivity: int = 2000
     max_contacts: int = 2000

@@ -53,7 +53,7 @@ def _max_step(v, dv):
 
 def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n"],
              b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
-             reg: float = 1e-5, hessian_dtype=None) -> IPMResult:
+             reg: float = 1e-9, hessian_dtype=None) -> IPMResult:
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
@@ -63,6 +63,9 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         iters: fixed number of predictor-corrector iterations.
         tol: convergence tolerance, relative to ``1 + |b|_inf`` / ``1 + |c|_inf``.
         reg: diagonal regularisation of the Newton matrix, relative to its trace.
+            Keep it tiny in float64: 1e-5 stalled the dual residual at 1e-3 on the
+            moving car (V rel. RMSE 0.097 instead of 0.05); 1e-9 converges in ~20
+            iterations.
         hessian_dtype: dtype in which ``A^T W A`` (the M n^2 part) is formed, e.g.
             float32 inside a float64 solve: twice as fast, and the residuals,
             factorisation and updates stay in the solve's dtype, so the iteration

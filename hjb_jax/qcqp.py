@@ -18,9 +18,9 @@ Conventions shared by both solvers:
   largest entry is below ``zero_row_tol`` is a *zero row*: ``0 u <= h_i`` holds
   iff ``h_i >= 0`` and no ``u`` can change that.
 * ``violation`` is ``max(0, max_i (a_i u - b_i), max_{zero rows} -h_i)``.
-* ``feasible`` is True iff every non-zero row holds within
-  ``feas_tol * (u_max + min(|u_ref|, 1e3 u_max))`` and every zero row has
-  ``h_i >= 0``.
+* ``feasible`` is True iff every non-zero row holds within ``feas_tol u_max``
+  (exact path; ``feas_tol (u_max + min(|u_ref|, 1e3 u_max))`` for the barrier)
+  and every zero row has ``h_i >= 0``.
 * When the non-zero rows cannot all hold inside the ball, the returned ``u`` is
   a *least-violating* input: it minimises the largest normalised violation
   ``t(u) = max_i (a_i u - b_i)`` over the non-zero rows and ``|u| <= u_max``, and
@@ -229,11 +229,7 @@ def _project_disk(r, a, b, tol):
         scores.append(jnp.maximum(on_line(corner, ti, tri, Ki), on_line(corner, tj, trj, Kj)))
         valid.append(nonpar)
     cands, score, valid = (jnp.concatenate(x) for x in (cands, scores, valid))
-    ok = (
-        valid
-        & (_dot(cands, cands) <= 1.0 + 2 * tol / _tol_scale(r))
-        & (_max_rows(cands, a, b) <= tol)
-    )
+    ok = valid & (_dot(cands, cands) <= 1.0 + 2 * tol) & (_max_rows(cands, a, b) <= tol)
     x = cands[jnp.argmin(jnp.where(ok, score, jnp.inf))]
     return x / jnp.maximum(1.0, jnp.linalg.norm(x)), jnp.any(ok)
 
@@ -309,9 +305,7 @@ def _solve_disk(r, a, b, tol):
         return _project_disk(r, a, b, tol)[0]
     y, t = _least_violation_disk(a, b)
     # Both projections (original and relaxed rows) in one vmapped call.
-    xs, found = jax.vmap(_project_disk, (None, None, 0, None))(
-        r, a, jnp.stack([b, b + jnp.maximum(t, 0.0)]), tol
-    )
+    xs, found = jax.vmap(_project_disk, (None, None, 0, None))(r, a, jnp.stack([b, b + jnp.maximum(t, 0.0)]), tol)
     return jnp.where(found[0], xs[0], jnp.where(found[1], xs[1], y))
 
 
@@ -352,12 +346,7 @@ def _barrier_newton(z, obj, C, d, m, mus, n_ls):
         s = jnp.where(s > 0, s, 1.0)
         w = jnp.where(w > 0, w, 1.0)
         grad = g / mu + C.T @ (1.0 / s) + 2.0 * x / w
-        hess = (
-            H / mu
-            + (C.T / (s * s)) @ C
-            + jnp.diag(jnp.where(ball, 2.0 / w, 0.0))
-            + 4.0 * jnp.outer(x, x) / (w * w)
-        )
+        hess = H / mu + (C.T / (s * s)) @ C + jnp.diag(jnp.where(ball, 2.0 / w, 0.0)) + 4.0 * jnp.outer(x, x) / (w * w)
         return grad, hess, ok, s, x, w
 
     def step(z, mu):
@@ -381,9 +370,7 @@ def _barrier_newton(z, obj, C, d, m, mus, n_ls):
         slopes, feas = jax.vmap(slope)(alphas)
         good = feas & (slopes <= 0)
         # The largest descending step; else the smallest feasible one; else stay.
-        al = jnp.where(
-            jnp.any(good), alphas[jnp.argmax(good)], jnp.where(feas[-1], alphas[-1], 0.0)
-        )
+        al = jnp.where(jnp.any(good), alphas[jnp.argmax(good)], jnp.where(feas[-1], alphas[-1], 0.0))
         return z + al * dz, -jnp.dot(grad, dz)
 
     z, decs = jax.lax.scan(step, z, mus)
@@ -408,9 +395,9 @@ def _solve_ball(r, a, b, tol, outer, newton, mu_final, n_ls):
     dt = r.dtype
     a = jnp.concatenate([a, jnp.eye(1, m, dtype=dt)])
     b = jnp.concatenate([b, jnp.full(1, _B_HI, dt)])
-    mus = jnp.concatenate(
-        [jnp.repeat(jnp.geomspace(1.0, mu_final, outer), newton), jnp.full(newton, mu_final)]
-    ).astype(dt)
+    mus = jnp.concatenate([jnp.repeat(jnp.geomspace(1.0, mu_final, outer), newton), jnp.full(newton, mu_final)]).astype(
+        dt
+    )
 
     def lin(z):
         return jnp.zeros_like(z).at[-1].set(1.0), jnp.zeros((z.shape[0],) * 2, dt)
@@ -495,13 +482,13 @@ def _polish(r, a, b, x, tol, taus=(1e-5, 1e-4, 1e-3, 1e-2)):
 # ----------------------------------------------------------------------------
 
 
-def _report(u, r, a, b, h, zero, R, feas_tol, converged, steps):
-    """Assemble a QPSolution for u in original units (a, b normalised, unclipped)."""
+def _report(u, a, b, h, zero, tol, converged, steps):
+    """Assemble a QPSolution for u in original units (a, b normalised, unclipped;
+    tol in units of u)."""
     res = a @ u - b
     v_rows = jnp.max(jnp.where(zero, -jnp.inf, res), initial=-jnp.inf)
     v_zero = jnp.max(jnp.where(zero, -h, -jnp.inf), initial=-jnp.inf)
     violation = jnp.maximum(0.0, jnp.maximum(v_rows, v_zero))
-    tol = feas_tol * R * _tol_scale(r / jnp.where(R > 0, R, 1.0))
     feasible = (v_rows <= tol) & jnp.all(jnp.where(zero, h >= 0, True))
     active = ~zero & (res >= jnp.maximum(v_rows, 0.0) - tol)
     return QPSolution(
@@ -544,8 +531,8 @@ def solve(
         method: "auto" (exact enumeration if m == 2, barrier otherwise),
             "exact" (m == 2 only) or "barrier".
         feas_tol: relative feasibility tolerance; rows may be violated by
-            ``feas_tol * (u_max + min(|u_ref|, 1e3 u_max))``. Default 64
-            machine epsilons.
+            ``feas_tol u_max`` (exact) or ``feas_tol (u_max + min(|u_ref|,
+            1e3 u_max))`` (barrier). Default 64 machine epsilons.
         zero_row_tol: rows with max |G_ij| <= this are zero rows. Default
             sqrt of the dtype's smallest normal number.
         outer, newton, mu_final, line_search: barrier schedule (``outer``
@@ -580,22 +567,24 @@ def solve(
     a_in = jnp.where(zero[:, None], e1, a)
     b_in = jnp.where(zero, _B_HI, jnp.clip(b / Rs, _B_LO, _B_HI))
     r_in = r / Rs
-    tol = 0.25 * feas_tol * _tol_scale(r_in)
 
     if method == "exact":
+        # Every candidate near the disk is formed from a, b and r / |r| only,
+        # so its rounding does not grow with |u_ref|: tolerances are relative
+        # to u_max alone.
+        tol = 0.25 * feas_tol
         x = _solve_disk(r_in, a_in, b_in, tol)
         converged, steps = True, 0
     elif method == "barrier":
+        tol = 0.25 * feas_tol * _tol_scale(r_in)
         f32 = dt == jnp.float32
         outer = (10 if f32 else 16) if outer is None else outer
         mu_final = (1e-7 if f32 else 1e-13) if mu_final is None else mu_final
-        x, converged, steps = _solve_ball(
-            r_in, a_in, b_in, tol, outer, newton, mu_final, line_search
-        )
+        x, converged, steps = _solve_ball(r_in, a_in, b_in, tol, outer, newton, mu_final, line_search)
     else:
         raise ValueError(f"unknown method {method!r}")
     u = jnp.where(big, Rs * x, 0.0)
-    return _report(u, r, a, b, h, zero, R, feas_tol, converged, steps)
+    return _report(u, a, b, h, zero, 4 * tol * R, converged, steps)
 
 
 # ----------------------------------------------------------------------------
@@ -608,9 +597,7 @@ def polygon_rows(u_max: float, n_poly: int) -> tuple[np.ndarray, np.ndarray]:
     in the circle of radius u_max (vertices on the circle). Its inradius is
     ``u_max cos(pi / n_poly)``."""
     theta = 2 * np.pi * (np.arange(n_poly) + 0.5) / n_poly
-    return np.stack([np.cos(theta), np.sin(theta)], 1), np.full(
-        n_poly, u_max * np.cos(np.pi / n_poly)
-    )
+    return np.stack([np.cos(theta), np.sin(theta)], 1), np.full(n_poly, u_max * np.cos(np.pi / n_poly))
 
 
 def _piqp_qp(P, c, Gq, hq, eps):
@@ -664,9 +651,7 @@ def solve_piqp(u_ref, G, h, u_max, n_poly: int = 64, eps: float = 1e-9) -> QPSol
         P1 = np.diag([1e-9, 1e-9, 0.0])
         st1, z = _piqp_qp(P1, np.array([0.0, 0.0, 1.0]), Gt, np.concatenate([bn, Pb]), eps)
         t = z[2]
-        status, u = _piqp_qp(
-            2 * np.eye(2), -2 * r, Gq, np.concatenate([bn + t + 1e-7 * (1 + R), Pb]), eps
-        )
+        status, u = _piqp_qp(2 * np.eye(2), -2 * r, Gq, np.concatenate([bn + t + 1e-7 * (1 + R), Pb]), eps)
         if status != piqp.PIQP_SOLVED:
             u = z[:2]
         solved = st1 == piqp.PIQP_SOLVED

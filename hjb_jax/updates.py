@@ -96,7 +96,7 @@ def _unit_rows(A, b):
     return A * s[:, None], b * s
 
 
-def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 30,
+def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 50,
               n_positivity: int = 2000, max_contacts: int = 2000):
     """The maximal-subsolution QP for ``mu_V`` (see module docstring).
 
@@ -181,7 +181,7 @@ def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e
     return mu_u, jnp.sqrt(jnp.mean(r**2))
 
 
-def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 30, actor_iters: int = 8,
+def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 50, actor_iters: int = 8,
                         n_positivity: int = 2000, max_contacts: int = 2000) -> UpdateRule:
     """GP default rule: critic by the maximal-subsolution QP, actor by LM on Eq. (6)."""
 

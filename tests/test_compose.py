@@ -248,6 +248,23 @@ def test_vmap_over_scenes_equals_loop(car, goal):
                                        atol=1e-5)
 
 
+def test_cached_gp_equals_the_model():
+    """The composer's GPMean (precomputed K^{-1} mu, expanded distances) gives the
+    GPModel's V and u* to float32 rounding."""
+    from hjb_jax.models.gp import GPModel, disc_base_points
+
+    base = disc_base_points(6.5, 0.5)
+    b = jnp.asarray(base)
+    r = jnp.linalg.norm(b, axis=1)  # smooth means, like a trained distance-like V
+    m = GPModel(base, 0.75, mu_v=r + 0.3 * jnp.sin(b[:, 0]),
+                mu_u=-b / jnp.maximum(r, 0.5)[:, None] + 0.2 * jnp.cos(b[:, ::-1]))
+    x = jax.random.uniform(jax.random.PRNGKey(0), (64, 2), minval=-6.0, maxval=6.0)
+    V, u = Cm.GPMean.of(m).value_policy(x)
+    scale = float(jnp.max(jnp.abs(m.value(x))))
+    np.testing.assert_allclose(V, m.value(x), atol=1e-4 * scale)
+    np.testing.assert_allclose(u, m.policy(x), atol=1e-4 * float(jnp.max(jnp.abs(m.policy(x)))))
+
+
 # ----------------------------------------------------------------------------- validation
 def test_mismatched_motion_is_refused(car, goal):
     with pytest.raises(ValueError, match=r"trained moving at \[0.8, 0.0\].*heading=3.14159"):

@@ -70,9 +70,7 @@ def ref_qp(r, a, b, R):
     cands, scores = [], []
 
     def add(u, kkt):
-        kkt = (
-            kkt & (_rows_max(u, a, b) <= tp) & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
-        )
+        kkt = kkt & (_rows_max(u, a, b) <= tp) & (np.sum(u * u, -1) <= (R * R)[:, None] * (1 + 1e-12))
         cands.append((u, kkt))
         scores.append(np.where(kkt, np.sum((u - r[:, None]) ** 2, -1), np.inf))
 
@@ -198,9 +196,7 @@ def make_instances(rng, N, M):
     G = np.where(zero[..., None], 0.0, G)
     h = np.where(zero, rng.choice([1.0, 0.3, -0.5], (N, M), p=[0.6, 0.3, 0.1]), h)
     if M >= 1:  # padding rows 0 u <= 1 at the end of some instances
-        pad = (rng.random(N) < 0.15)[:, None] & (
-            np.arange(M) >= M - rng.integers(1, M + 1, N)[:, None]
-        )
+        pad = (rng.random(N) < 0.15)[:, None] & (np.arange(M) >= M - rng.integers(1, M + 1, N)[:, None])
         G = np.where(pad[..., None], 0.0, G)
         h = np.where(pad, 1.0, h)
     f32 = np.float32
@@ -303,7 +299,8 @@ def pad_rows(rng, G, h, M):
 def random_results():
     """10,400 instances with 0 to 12 rows. To bound compile time the shapes are
     M = 0, 1, 2 and 12; the M = 12 batch holds instances with 3 to 12 real
-    rows, padded with 0 u <= 1 rows at random positions."""
+    rows, padded with 0 u <= 1 rows at random positions, and 10% of them have
+    |u_ref| between 10 and 1000 u_max."""
     rng = np.random.default_rng(2024)
     rows = []
     for M in (0, 1, 2):
@@ -312,7 +309,9 @@ def random_results():
     parts = []
     for k in range(3, 13):
         r, G, h, R = make_instances(rng, 800, k)
-        parts.append((r, *pad_rows(rng, G, h, 12), R))
+        far = rng.random(800) < 0.1  # |u_ref| up to 1e3 u_max
+        r = np.where(far[:, None], r * 10.0 ** rng.uniform(1, 3, (800, 1)), r)
+        parts.append((r.astype(np.float32).astype(np.float64), *pad_rows(rng, G, h, 12), R))
     r, G, h, R = (np.concatenate(x) for x in zip(*parts))
     rows.append((12, (r, G, h, R), reference(r, G, h, R), run_jax(r, G, h, R)))
     return rows
@@ -334,9 +333,7 @@ def test_exact_m2_random(random_results):
         # Feasible: the solution itself.
         f = ref["feasible"] & ref["qp_ok"]
         err = np.linalg.norm(sol.u - ref["u"], axis=1) / scale
-        assert np.all(err[f] <= 1e-4), (
-            f"M={M}: max err {err[f].max()} at {np.flatnonzero(err > 1e-4)}"
-        )
+        assert np.all(err[f] <= 1e-4), f"M={M}: max err {err[f].max()} at {np.flatnonzero(err > 1e-4)}"
         worst_u = max(worst_u, err[f].max(initial=0))
         n_feas += f.sum()
         # Infeasible (non-zero rows): the least violation is attained.
@@ -397,6 +394,23 @@ def test_zero_duplicate_padding_and_scaled_rows():
     assert not bad.feasible and abs(bad.violation - 0.25) < 1e-6
 
 
+def test_extreme_inputs_stay_finite_and_in_the_ball():
+    f32 = np.finfo(np.float32)
+    cases = [  # (u_ref, G, h, u_max), all with M = 3 (shared compile)
+        ([1.0, 2.0], [[1, 0], [0, 1], [0, 0]], [np.inf, 0.3, 1], 1.0),
+        ([1.0, 2.0], [[1, 0], [0, 1], [0, 0]], [-np.inf, 0.3, 1], 1.0),
+        ([1.0, 2.0], [[1e30, 1e30], [0, 1], [1e-30, 0]], [1e29, 0.3, -1], 1.0),
+        ([1e20, 2.0], [[1, 0], [0, 1], [1, 1]], [0.5, 0.3, 5.0], 1.0),
+        ([1.0, 2.0], [[1, 0], [0, 1], [1, 1]], [0.5, -0.3, 5.0], 0.0),
+        ([f32.max, -f32.max], [[1, 0], [-1, 0], [0, 1]], [-0.5, -0.5, 0.0], 2.0),
+    ]
+    for r, G, h, R in cases:
+        for method in ("exact", "barrier"):
+            s = _solve32(r, np.array(G, float), np.array(h, float), R, method)
+            assert np.all(np.isfinite(s.u)) and not np.isnan(s.violation), (r, G, h, method)
+            assert np.linalg.norm(s.u) <= R * (1 + 1e-5)
+
+
 def test_infeasible_slab_returns_closest_least_violating_input():
     # x >= 0.5 and x <= -0.5: the least max violation is 0.5, attained on the
     # segment x = 0, |y| <= R; the closest point of it to r is (0, clip(r_y)).
@@ -445,9 +459,7 @@ def test_general_m_against_slsqp(m):
         assert out.feasible[n]
         errs.append(np.linalg.norm(out.u[n] - res.x) / max(1.0, np.linalg.norm(r[n])))
     errs = np.array(errs)
-    print(
-        f"\nm={m}: {len(errs)} feasible, max err {errs.max():.2e}, converged {out.converged.mean():.2f}"
-    )
+    print(f"\nm={m}: {len(errs)} feasible, max err {errs.max():.2e}, converged {out.converged.mean():.2f}")
     assert len(errs) >= 80 and errs.max() <= 1e-4 and np.median(errs) <= 1e-5
 
 
@@ -493,9 +505,7 @@ def test_vmap_equals_loop():
     for n in range(N):
         s = single()(r[n], G[n], h[n], R[n])
         for name in QPSolution._fields:
-            np.testing.assert_allclose(
-                np.asarray(getattr(out, name)[n]), np.asarray(getattr(s, name)), atol=1e-6
-            )
+            np.testing.assert_allclose(np.asarray(getattr(out, name)[n]), np.asarray(getattr(s, name)), atol=1e-6)
 
 
 def test_float64_agrees_with_float32(random_results):

@@ -48,7 +48,7 @@ class Oracle(eqx.Module):
     u_max: Float[Array, ""]
     sensing_radius: Float[Array, ""]
 
-    def step(self, agent_pos: Float[ArrayLike, 2], element_positions: Float[ArrayLike, "J 2"]):
+    def step(self, agent_pos: Float[ArrayLike, " 2"], element_positions: Float[ArrayLike, "J 2"]):
         """:func:`oracle_step` as a method (the controller interface of ``scenarios``)."""
         return oracle_step(self, agent_pos, element_positions)
 
