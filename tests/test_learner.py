@@ -164,6 +164,14 @@ def test_small_moving_case_gets_the_drift(small_cfg, tmp_path):
     assert ahead < behind
     Vr, _ = ref.exact_moving(prim.shape, jnp.array([0.8, 0.0]), 0.5, jnp.array([[3.5, 0.0], [-3.5, 0.0]]))
     np.testing.assert_allclose([ahead, behind], np.asarray(Vr), rtol=0.15)
+    # The lower a.e. solutions are the failure mode (MATH.md section 2): nowhere may V
+    # fall below the exact value by more than 15% of its range. Measured at the full
+    # default budget: the worst deficit is 0.65 (11% of max V = 6.0), behind the car at
+    # the edge of the evaluation disc, where the smooth GP rounds a concave kink.
+    g = ref.evaluation_grid(prim.shape, 5.0, 0.1)
+    Vg = np.asarray(prim.value(g))
+    Vrg = np.asarray(ref.exact_moving(prim.shape, jnp.array([0.8, 0.0]), 0.5, g)[0])
+    assert np.min(Vg - Vrg) >= -0.15 * Vrg.max(), (np.min(Vg - Vrg), Vrg.max())
 
 
 def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):

@@ -262,7 +262,7 @@ def run(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     })
     if cfg.controller == "learned":
         metrics.update({"p": float(cfg.p), "c": float(cfg.c), "V_min": float(cfg.V_min),
-                        "domain_margin": float(cfg.domain_margin)})
+                        "domain_margin": float(cfg.domain_margin), "pullback": float(cfg.pullback)})
     else:
         metrics.update({"c": float(cfg.c), "oracle_margin": float(cfg.oracle_margin)})
     (out / "config.json").write_text(json.dumps(resolved if resolved is not None else to_dict(cfg),
