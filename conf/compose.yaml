@@ -15,7 +15,7 @@ p: 1.0
 c: 1.0
 V_min: 0.6        # safe set V >= V_min^(1/p) (learned composer)
 domain_margin: 1.0   # obstacles are trusted to domain_radius - domain_margin
-pullback: 0.35     # the goal state is pulled onto this fraction of its domain
+pullback: 0.6      # the goal state is pulled onto this fraction of its domain
 oracle_margin: 0.05
 cbf_tol: 0.01
 figures: true

@@ -97,7 +97,7 @@ def main(argv=None) -> dict:
         goal = _untrained("goal", 2.0, 2.0, (0.0, 0.0))
         car = _untrained("obstacle", 4.0, 2.0, (0.8, 0.0))
     comp = Cm.make_composer(S.element_specs(scene, goal, car), p=1.0, c=1.0, V_min=0.6,
-                            domain_margin=1.0, pullback=0.35)
+                            domain_margin=1.0, pullback=0.6)
     cars = S.initial_cars(scene, jax.random.PRNGKey(0))
     agent = jnp.asarray([0.3, 1.5], jnp.float32)
     J = scene.n_cars

@@ -298,15 +298,20 @@ class ComposeInfo(NamedTuple):
 
 def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
                   V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
-                  pullback: float = 0.35, v_floor: float = 1e-6, sign: int = 1) -> Composer:
+                  pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1) -> Composer:
     """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
 
     The defaults were tuned for GP primitives from the default trainer (q = 0.5,
     lambda = 0, training disc 5.5) on street crossings of several densities and
     layouts (``experiments/demo.py``): ``V >= 0.6`` keeps about 0.3 m behind a car
     at 0.8, 0.5 m beside it and 1.25 m ahead of it; the car primitive is trusted
-    to 4.5 m (``domain_margin = 1``) and the goal primitive is read at 35% of its
-    disc (about 1.9 m), where its policy is accurate.
+    to 4.5 m (``domain_margin = 1``), beyond which its policy degrades, and the
+    goal primitive is read at 60% of its disc (3.3 m), well inside the region
+    where its policy is accurate. A goal primitive that is accurate only near its
+    element needs a smaller ``pullback`` (with one whose policy was poor beyond
+    2 m, 0.9 gave 0% success and 0.35 gave 100%); reading it further out brings
+    ``u_g`` closer to the true optimal direction (exact primitives: 0.35 left 3%
+    of episodes in QP deadlocks, 0.6 and 0.8 none).
 
     Args:
         elements: exactly one ``role="goal"`` element and any number of obstacles.

@@ -120,11 +120,12 @@ def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 50
         f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
         model64, tr64 = jax.tree.map(f64, (model, tr))
         task64 = jax.tree.map(f64, task)
-        z, res = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts)
+        z, res = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
+                              whiten=not isinstance(model, GPModel))
     return z.astype(out_dtype), res
 
 
-def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts):
+def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten):
     J = model.critic_features(tr.x)
     D = model.critic_directional(tr.x, tr.xdot)
     A1 = -(D - task.discount * J)
@@ -138,12 +139,24 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts):
     b2 = jnp.where(term, 0.0, 1.0)
     A3 = -J[:n_positivity]
     b3 = jnp.zeros(A3.shape[0], b1.dtype)
-    A, b = _unit_rows(jnp.concatenate([A1, A2, A3]), jnp.concatenate([b1, b2, b3]))
+    A = jnp.concatenate([A1, A2, A3])
+    b = jnp.concatenate([b1, b2, b3])
     w = jnp.mean(J, 0)
+    if whiten:
+        # Solve in coordinates where the features on the data are orthonormal
+        # (head = T z), dropping directions the data cannot see. MLP features are
+        # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
+        # singular even in float64.
+        _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
+        keep = S > 1e-7 * S[0]
+        T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
+        A, w = A @ T, w @ T
+    A, b = _unit_rows(A, b)
     n = w.shape[0]
     P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(n, dtype=w.dtype)
     res = solve_qp(P, -w, A, b, iters=iters)
-    return res.z, res
+    z = T @ res.z if whiten else res.z
+    return z, res
 
 
 def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e-3,

@@ -24,3 +24,33 @@ def run_cli(fn):
         msg = str(e).strip().splitlines()[0]
         print(f"error: {msg}", file=sys.stderr)
         sys.exit(2)
+
+
+def run_hydra(hydra_main) -> None:
+    """Call a ``@hydra.main`` function; composition errors become one ``error:`` line, exit 2.
+
+    With ``HYDRA_FULL_ERROR=1`` Hydra re-raises composition errors (unknown key,
+    wrong type) instead of printing several lines and exiting 1; they are caught
+    here and printed as one line. A user who set it to 1 gets the full traceback.
+    """
+    import os
+
+    user_full = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        hydra_main()
+    except SystemExit:
+        raise
+    except Exception as e:
+        if user_full:
+            raise
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        sys.exit(2)
+
+
+def one_line(e: BaseException) -> str:
+    first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    cause = e.__cause__
+    if cause is not None and str(cause).strip():
+        first += " " + str(cause).strip().splitlines()[0]
+    return first

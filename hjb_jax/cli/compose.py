@@ -15,12 +15,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hjb_jax.cli import CONF_DIR, run_cli
+from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
 from hjb_jax.scenarios import StreetCrossing
 
 SNAPSHOT_STEPS = (0, 50, 100, 150, 200)
@@ -46,7 +45,7 @@ class ComposeConfig:
     c: float = 1.0
     V_min: float = 0.6
     domain_margin: float = 1.0
-    pullback: float = 0.35
+    pullback: float = 0.6
     oracle_margin: float = 0.05
     cbf_tol: float = 0.01
     figures: bool = True
@@ -321,28 +320,7 @@ def main():
         d = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
         return run_cli(lambda: _task(d))
 
-    # With HYDRA_FULL_ERROR=1 Hydra re-raises composition errors (unknown key, wrong
-    # type) instead of printing several lines and exiting 1; they are caught below and
-    # printed as one line. A user who set it to 1 gets the full traceback.
-    user_full = os.environ.get("HYDRA_FULL_ERROR") == "1"
-    os.environ["HYDRA_FULL_ERROR"] = "1"
-    try:
-        _main()
-    except SystemExit:
-        raise
-    except Exception as e:
-        if user_full:
-            raise
-        print(f"error: {_one_line(e)}", file=sys.stderr)
-        sys.exit(2)
-
-
-def _one_line(e: BaseException) -> str:
-    first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-    cause = e.__cause__
-    if cause is not None and str(cause).strip():
-        first += " " + str(cause).strip().splitlines()[0]
-    return first
+    run_hydra(_main)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
-from hjb_jax.cli import CONF_DIR, run_cli
+from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
 
 
 def _register():
@@ -45,16 +44,7 @@ def main():
         d = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
         return run_cli(lambda: _task(d))
 
-    # Hydra prints its own tracebacks for composition errors; keep them to one line.
-    os.environ.setdefault("HYDRA_FULL_ERROR", "0")
-    try:
-        _main()
-    except SystemExit:
-        raise
-    except Exception as e:  # pragma: no cover
-        print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
-              file=sys.stderr)
-        sys.exit(2)
+    run_hydra(_main)
 
 
 if __name__ == "__main__":
