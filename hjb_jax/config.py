@@ -126,9 +126,7 @@ def from_dict(cls, d: dict[str, Any], prefix: str = ""):
     for k, v in d.items():
         if k not in known:
             raise ConfigError(f"unknown config key '{prefix}{k}' (allowed: {', '.join(known)})")
-        ft = known[k].default_factory if known[k].default_factory is not dataclass else None  # noqa
-        default = cls()
-        sub = getattr(default, k)
+        sub = getattr(cls(), k)
         kwargs[k] = from_dict(type(sub), v, f"{prefix}{k}.") if is_dataclass(sub) else v
     return cls(**kwargs)
 
@@ -227,7 +225,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _int_at_least("trainer.actor_iters", t.actor_iters, 0)
     for k in ("lr", "lr_end"):
         _positive(f"trainer.{k}", getattr(t, k))
-    for k in ("ridge", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity", "push_start", "push_end"):
+    for k in ("ridge", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity",
+              "push_start", "push_end"):
         _nonneg(f"trainer.{k}", getattr(t, k))
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
@@ -308,7 +307,8 @@ def build_rule(cfg: TrainConfig):
     def weights(epoch):
         frac = jnp.clip(epoch / E, 0.0, 1.0)
         push = t.push_start * (t.push_end / t.push_start) ** frac if t.push_start > 0 else 0.0
-        return LossWeights(residual=t.w_residual, actor_residual=t.w_actor_residual, contact=t.w_contact, subsolution=t.w_subsolution,
+        return LossWeights(residual=t.w_residual, actor_residual=t.w_actor_residual, contact=t.w_contact,
+                           subsolution=t.w_subsolution,
                            positivity=t.w_positivity, push=push)
 
     return first_order(tx, weights)
