@@ -1,7 +1,7 @@
 # MLP: Adam on the contact and branch-selection terms (subsolution hinge and an
 # annealed push toward larger V) for the critic, and on the Eq. (6) residual with
 # the critic held fixed for the actor. Measured on the static 4x2 rectangle:
-# V rel. RMSE 0.32, cosine 0.90 in 70 s: below the bar (0.08 / 0.95); see README.
+# V rel. RMSE 0.42, cosine 0.90 in 46 s: below the bar (0.08 / 0.95); see README.
 name: mlp
 rule: adam
 epochs: 1000
