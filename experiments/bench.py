@@ -7,7 +7,6 @@ So far: the QCQP solver against piqp, and the composer step latency.
 
 from __future__ import annotations
 
-import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -16,19 +15,11 @@ HERE = Path(__file__).resolve().parent
 
 
 def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
+    sys.path.insert(0, str(HERE))
+    from bench_qcqp import machine as info
 
-    import jax
-
-    return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, jax {jax.__version__}"
+    m = info()
+    return ", ".join(f"{k} {v}" for k, v in m.items())
 
 
 def main() -> int:
