@@ -58,6 +58,13 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     rule = C.build_rule(cfg)
     task = Task(env_params.cost, jnp.float32(cfg.discount))
     t = cfg.trainer
+    n_base = getattr(model, "n_base", None)
+    if t.rule == "maximal_subsolution" and n_base and t.n_envs * t.n_steps < 20 * n_base:
+        import warnings
+
+        warnings.warn(f"{t.n_envs * t.n_steps} transitions for {n_base} GP base points: below 20 per "
+                      "base point the fit is unreliable (measured: 2,000 transitions gave V rel. RMSE 6.6, "
+                      "20,000 gave 0.04)", stacklevel=2)
     model, hist = train(env_params, model, rule, task, epochs=t.epochs, n_envs=t.n_envs,
                         n_steps=t.n_steps, seed=cfg.seed, chunk=t.chunk, progress=cfg.progress)
     if t.polish:
@@ -80,6 +87,12 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     for k in ("qp_converged", "qp_gap"):
         if k in hist:
             metrics[k] = float(hist[k][-1])
+    if metrics.get("qp_converged", 1.0) < 1.0:
+        import warnings
+
+        warnings.warn(f"the critic QP did not converge (gap {metrics['qp_gap']:.3g}); V is unreliable. "
+                      "More transitions (trainer.n_envs, trainer.n_steps) or trainer.qp_iters may help",
+                      stacklevel=2)
     resolved = resolved if resolved is not None else C.to_dict(cfg)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     with open(out / "history.jsonl", "w") as f:

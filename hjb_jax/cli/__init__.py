@@ -8,6 +8,14 @@ from pathlib import Path
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 
 
+def quiet_logs() -> None:
+    """Hydra logs at INFO; keep jax's backend probing and orbax's chatter out of it."""
+    import logging
+
+    for name in ("absl", "jax._src.xla_bridge", "jax"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def run_cli(fn):
     """Run ``fn()``; turn config and input errors into one line on stderr and exit code 2."""
     from omegaconf.errors import OmegaConfBaseException
@@ -15,6 +23,7 @@ def run_cli(fn):
     from hjb_jax.config import ConfigError
     from hjb_jax.primitive import PrimitiveLoadError
 
+    quiet_logs()
     try:
         return fn()
     except (ConfigError, PrimitiveLoadError) as e:

@@ -38,9 +38,6 @@ def main():
 
     @hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
     def _main(cfg):
-        import logging
-
-        logging.getLogger("absl").setLevel(logging.WARNING)  # orbax is chatty at INFO
         d = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
         return run_cli(lambda: _task(d))
 
