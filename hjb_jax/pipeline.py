@@ -73,7 +73,7 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
                           progress=False)
         hist["train_seconds"] += h2["train_seconds"]
         hist["env_steps"] += h2["env_steps"]
-        for k in ("qp_converged", "qp_gap"):
+        for k in ("qp_converged", "qp_gap", "qp_dual"):
             hist[k] = h2[k]
     jax.block_until_ready(model)
     prim = Primitive(model=model, shape=shape, velocity=env_params.dynamics.velocity,
@@ -84,15 +84,15 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
                     "trainer": cfg.trainer.name})
-    for k in ("qp_converged", "qp_gap"):
+    for k in ("qp_converged", "qp_gap", "qp_dual"):
         if k in hist:
             metrics[k] = float(hist[k][-1])
     if metrics.get("qp_converged", 1.0) < 1.0:
         import warnings
 
-        warnings.warn(f"the critic QP did not converge (gap {metrics['qp_gap']:.3g}); V is unreliable. "
-                      "More transitions (trainer.n_envs, trainer.n_steps) or trainer.qp_iters may help",
-                      stacklevel=2)
+        warnings.warn(f"the critic QP stopped short of its tolerance (gap {metrics['qp_gap']:.2g}, relative "
+                      f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
+                      "trainer.qp_iters or more transitions may help", stacklevel=2)
     resolved = resolved if resolved is not None else C.to_dict(cfg)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     with open(out / "history.jsonl", "w") as f:
