@@ -30,7 +30,8 @@ Conventions shared by both solvers:
   The result never holds NaN, and ``|u| <= u_max`` up to rounding.
 
 Cost of the exact path: O(M^2) candidate points, each checked against M rows,
-plus an O(M^3) least-violation pass (computed always: under ``vmap`` a branch
+plus an O(M^3) least-violation pass (skipped by a ``lax.cond`` when the problem
+is feasible; under ``vmap`` the cond is a select, so a batch pays for it: a branch
 costs as much as both), i.e. O(M^3) multiply-adds and O(M^2) memory.
 """
 
@@ -303,10 +304,16 @@ def _solve_disk(r, a, b, tol):
     """Eq. (12) in unit-disk coordinates, m = 2: exact, or least-violating."""
     if a.shape[0] == 0:
         return _project_disk(r, a, b, tol)[0]
-    y, t = _least_violation_disk(a, b)
-    # Both projections (original and relaxed rows) in one vmapped call.
-    xs, found = jax.vmap(_project_disk, (None, None, 0, None))(r, a, jnp.stack([b, b + jnp.maximum(t, 0.0)]), tol)
-    return jnp.where(found[0], xs[0], jnp.where(found[1], xs[1], y))
+    x0, found0 = _project_disk(r, a, b, tol)
+
+    def least_violating(_):
+        y, t = _least_violation_disk(a, b)
+        x1, found1 = _project_disk(r, a, b + jnp.maximum(t, 0.0), tol)
+        return jnp.where(found1, x1, y)
+
+    # Unbatched (one composer step) the O(M^3) least-violation pass runs only when the
+    # constraints cannot all hold; under vmap the cond becomes a select and both run.
+    return jax.lax.cond(found0, lambda _: x0, least_violating, None)
 
 
 # ----------------------------------------------------------------------------
