@@ -53,7 +53,7 @@ def _max_step(v, dv):
 
 def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n"],
              b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
-             reg: float = 1e-9, hessian_dtype=None) -> IPMResult:
+             reg: float = 1e-9) -> IPMResult:
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
@@ -66,13 +66,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
             Keep it tiny in float64: 1e-5 stalled the dual residual at 1e-3 on the
             moving car (V rel. RMSE 0.097 instead of 0.05); 1e-9 converges in ~20
             iterations.
-        hessian_dtype: dtype in which ``A^T W A`` (the M n^2 part) is formed, e.g.
-            float32 inside a float64 solve: twice as fast, and the residuals,
-            factorisation and updates stay in the solve's dtype, so the iteration
-            still converges (inexact Newton directions).
     """
-    hd = c.dtype if hessian_dtype is None else hessian_dtype
-    A_h = A.astype(hd)
     n, M = c.shape[0], b.shape[0]
     dt = c.dtype
     z = jnp.zeros(n, dt)
@@ -84,7 +78,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         rd = P @ z + c + A.T @ y
         rp = A @ z + s - b
         w = y / s
-        H = P + ((A_h.T * w.astype(hd)) @ A_h).astype(dt)
+        H = P + (A.T * w) @ A
         H = H + reg * (jnp.trace(H) / n) * eye
         L = jnp.linalg.cholesky(H)
 

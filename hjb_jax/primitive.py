@@ -190,7 +190,3 @@ def load_primitive(directory) -> Primitive:
     except Exception as e:  # orbax / tensorstore errors on truncated or corrupted data
         raise PrimitiveLoadError(f"{d}: cannot read the model checkpoint ({type(e).__name__}: {e})") from None
 
-
-def read_metadata(directory) -> dict:
-    """The ``primitive.json`` of a primitive directory (no arrays loaded)."""
-    return json.loads((Path(directory) / "primitive.json").read_text())

@@ -61,11 +61,6 @@ def trainable(model):
     return eqx.tree_at(lambda m: (m.input_scale, m.value_scale), spec, (False, False))
 
 
-def heads_only(model):
-    """Filter spec of the linear heads (critic and actor)."""
-    spec = jax.tree.map(lambda _: False, model)
-    return eqx.tree_at(lambda m: (m.critic_head, m.actor_head), spec, (True, True))
-
 
 def first_order(tx: optax.GradientTransformation,
                 weights: Callable[[jax.Array], LossWeights]) -> UpdateRule:
