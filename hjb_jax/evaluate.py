@@ -50,12 +50,15 @@ def rollout_cost(model, env_params: envlib.EnvParams, key, n_starts: int, horizo
                     (jnp.float32(1e6), jnp.float32(jnp.inf)))
     starts = jax.vmap(envlib.sample_state, (None, 0))(env_params, jax.random.split(key, n_starts))
 
+    # env.step reads neither the key nor the step count here (no reset, no step limit).
+    base = envlib.EnvState(x=starts, t=jnp.zeros(n_starts, jnp.int32),
+                           key=jax.random.split(key, n_starts))
+
     def body(carry, t):
         x, J, alive = carry
         u = model.policy(x)
         u = jnp.where(jnp.isfinite(u), u, 0.0)
-        st = envlib.EnvState(x=x, t=jnp.zeros(n_starts, jnp.int32), key=jax.random.split(key, n_starts))
-        nxt, tr = jax.vmap(envlib.step, (None, 0, 0))(p, st, u)
+        nxt, tr = jax.vmap(envlib.step, (None, 0, 0))(p, base._replace(x=x), u)
         speed = jnp.linalg.norm(tr.xdot, axis=-1)
         h = jnp.where(tr.terminated, jnp.linalg.norm(nxt.x - x, axis=-1) / jnp.maximum(speed, 1e-12),
                       p.dt)

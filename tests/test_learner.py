@@ -76,7 +76,7 @@ def static_run(small_cfg, tmp_path_factory):
     from hjb_jax.pipeline import run
 
     out = tmp_path_factory.mktemp("static")
-    cfg = small_cfg()
+    cfg = small_cfg(figures=True)
     metrics = run(cfg, out)
     return cfg, out, metrics
 
@@ -92,7 +92,8 @@ def test_short_static_run_reaches_stated_accuracy(static_run):
     for k in ("value_rel_rmse", "policy_cosine", "hjb_residual", "train_seconds", "env_steps"):
         assert k in saved
     for f in ("value.png", "policy.png", "setup.png", "primitive.json", "history.jsonl"):
-        assert not (out / f).exists() or (out / f).stat().st_size > 0
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    assert (out / "model").is_dir()
 
 
 def test_learned_value_is_nonnegative_and_zero_on_contact(static_run):

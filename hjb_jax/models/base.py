@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 from jaxtyping import Array, Float
@@ -11,8 +13,24 @@ class ValueModel(eqx.Module):
     """A critic ``V`` and actor ``u*`` over the element frame.
 
     Subclasses implement ``value1(x (2,)) -> ()`` and ``policy1(x (2,)) -> (2,)``.
-    ``grad V`` always comes from ``jax.grad`` of ``value1``.
+    ``grad V`` always comes from ``jax.grad`` of ``value1``. Models that are linear
+    in a critic head and an actor head (GP, MLP) name those fields in
+    ``critic_field`` / ``actor_field`` and provide ``critic_features``,
+    ``critic_directional`` and ``actor_features``; the second-order rules of
+    ``hjb_jax.updates`` use that view.
     """
+
+    critic_field: ClassVar[str] = ""
+    actor_field: ClassVar[str] = ""
+
+    def with_heads(self, critic_head=None, actor_head=None):
+        """A copy with the linear heads replaced (``None`` keeps one)."""
+        m = self
+        if critic_head is not None:
+            m = eqx.tree_at(lambda t: getattr(t, self.critic_field), m, critic_head)
+        if actor_head is not None:
+            m = eqx.tree_at(lambda t: getattr(t, self.actor_field), m, actor_head)
+        return m
 
     def value1(self, x: Float[Array, " 2"]) -> Float[Array, ""]:
         raise NotImplementedError

@@ -14,7 +14,8 @@ primitive is trusted only inside its training domain (MATH.md section 6).
 
 from __future__ import annotations
 
-import equinox as eqx
+from typing import ClassVar
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +57,8 @@ class GPModel(ValueModel):
     kinv: Float[Array, "n n"]
     mu_v: Float[Array, " n"]
     mu_u: Float[Array, "n 2"]
+    critic_field: ClassVar[str] = "mu_v"
+    actor_field: ClassVar[str] = "mu_u"
 
     def __init__(self, base, lengthscale=0.75, jitter=1e-2, mu_v=None, mu_u=None, kinv=None):
         base = jnp.asarray(base, jnp.float32)
@@ -108,13 +111,6 @@ class GPModel(ValueModel):
     def critic_directional(self, x, d):
         return self.directional_features(x, d)
 
-    def with_heads(self, critic_head=None, actor_head=None):
-        m = self
-        if critic_head is not None:
-            m = eqx.tree_at(lambda t: t.mu_v, m, critic_head)
-        if actor_head is not None:
-            m = eqx.tree_at(lambda t: t.mu_u, m, actor_head)
-        return m
 
     def directional_features(self, x: Float[Array, "N 2"], d: Float[Array, "N 2"]) -> Float[Array, "N n"]:
         """Rows ``dJ(x_i)/dx . d_i`` so that ``grad V(x_i) . d_i = rows @ mu_v`` (by ``jax.jvp``)."""

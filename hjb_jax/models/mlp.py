@@ -11,6 +11,8 @@ Inputs are divided by ``input_scale`` (the domain radius).
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -49,6 +51,8 @@ class MLPModel(ValueModel):
     actor_head: Float[Array, "w1 2"]
     input_scale: Float[Array, ""]
     value_scale: Float[Array, ""]
+    critic_field: ClassVar[str] = "critic_head"
+    actor_field: ClassVar[str] = "actor_head"
 
     def __init__(self, key, width: int = 64, depth: int = 2, input_scale=5.5, value_scale=5.0):
         k1, k2, k3, k4 = jax.random.split(key, 4)
@@ -86,10 +90,3 @@ class MLPModel(ValueModel):
     def actor_features(self, x):
         return jax.vmap(lambda xi: _features(self.actor_hidden, xi / self.input_scale))(x)
 
-    def with_heads(self, critic_head=None, actor_head=None):
-        m = self
-        if critic_head is not None:
-            m = eqx.tree_at(lambda t: t.critic_head, m, critic_head)
-        if actor_head is not None:
-            m = eqx.tree_at(lambda t: t.actor_head, m, actor_head)
-        return m
