@@ -115,6 +115,8 @@ class TrainConfig:
     progress: bool = True
     figures: bool = True
     reference: str = "auto"  # auto | grid | none
+    resume: bool = False  # continue from out_dir/train_state if a checkpoint is there
+    checkpoint_every: int = 500  # epochs between train-state checkpoints (0: none); also at the end
 
 
 def from_dict(cls, d: dict[str, Any], prefix: str = ""):
@@ -228,6 +230,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("ridge", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity",
               "push_start", "push_end"):
         _nonneg(f"trainer.{k}", getattr(t, k))
+    _int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
     return cfg

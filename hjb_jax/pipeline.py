@@ -17,9 +17,10 @@ import numpy as np
 from hjb_jax import config as C
 from hjb_jax import env as envlib
 from hjb_jax import reference as ref
+from hjb_jax.checkpoint import latest_meta, load_train_state, save_train_state
 from hjb_jax.evaluate import compare, hjb_residual
 from hjb_jax.primitive import Primitive, save_primitive
-from hjb_jax.train import train
+from hjb_jax.train import TrainingDiverged, TrainState, train
 from hjb_jax.updates import Task
 
 
@@ -46,6 +47,61 @@ def evaluate_primitive(prim: Primitive, env_params, cfg: C.TrainConfig) -> dict:
     return out
 
 
+class _History:
+    """``history.jsonl``: one JSON line per epoch, appended after every chunk (survives a crash).
+
+    A resumed run keeps the lines of the epochs before its checkpoint and drops
+    any written after it by the interrupted run.
+    """
+
+    def __init__(self, path: Path, start: int):
+        self.path = path
+        kept: list[str] = []
+        if start > 0 and path.is_file():
+            for line in path.read_text().splitlines():
+                try:
+                    if json.loads(line)["epoch"] < start:
+                        kept.append(line)
+                except (json.JSONDecodeError, KeyError, TypeError):
+                    break  # a line torn by the kill: drop it and the rest
+        path.write_text("".join(k + "\n" for k in kept))
+        self.last = json.loads(kept[-1]) if kept else {}
+
+    def append(self, end_epoch: int, infos: dict) -> None:
+        n = len(next(iter(infos.values())))
+        with open(self.path, "a") as f:
+            for i in range(n):
+                row = {"epoch": end_epoch - n + i}
+                row.update({k: float(np.asarray(v[i]).ravel()[0]) for k, v in infos.items()
+                            if np.asarray(v[i]).size == 1})
+                f.write(json.dumps(row) + "\n")
+                self.last = row
+
+
+def _initial_state(cfg: C.TrainConfig, out: Path, model, rule, resolved: dict):
+    """The fresh ``TrainState``, or with ``resume=true`` the checkpoint in ``out`` (and its seconds)."""
+    import shutil
+    import warnings
+
+    fresh = TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
+    if cfg.resume:
+        if latest_meta(out) is None:
+            warnings.warn(f"resume=true but {out / 'train_state'} holds no checkpoint: starting at epoch 0",
+                          stacklevel=3)
+            return fresh, 0.0
+        state, meta = load_train_state(out, fresh, config=resolved)
+        print(f"resuming {out} at epoch {meta['epoch']} of {cfg.trainer.epochs}", flush=True)
+        return state, float(meta.get("seconds", 0.0))
+    shutil.rmtree(out / "train_state", ignore_errors=True)  # a fresh run: no stale checkpoint
+    return fresh, 0.0
+
+
+def _diverged(e: TrainingDiverged, kept: str) -> TrainingDiverged:
+    err = TrainingDiverged(e.epoch, e.terms)
+    err.args = (f"{err.args[0]}; {kept}",)
+    return err
+
+
 def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | None = None) -> dict:
     """Train one primitive and write ``metrics.json``, the primitive and figures to ``out_dir``."""
     t_start = time.perf_counter()
@@ -65,8 +121,32 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         warnings.warn(f"{t.n_envs * t.n_steps} transitions for {n_base} GP base points: below 20 per "
                       "base point the fit is unreliable (measured: 2,000 transitions gave V rel. RMSE 6.6, "
                       "20,000 gave 0.04)", stacklevel=2)
-    model, hist = train(env_params, model, rule, task, epochs=t.epochs, n_envs=t.n_envs,
-                        n_steps=t.n_steps, seed=cfg.seed, chunk=t.chunk, progress=cfg.progress)
+    resolved = resolved if resolved is not None else C.to_dict(cfg)
+    state, prev_seconds = _initial_state(cfg, out, model, rule, resolved)
+    start = int(state.epoch)
+    log = _History(out / "history.jsonl", start)
+    last_ckpt = [start]
+
+    def on_chunk(st, infos):
+        log.append(int(st.epoch), infos)
+        e = int(st.epoch)
+        if cfg.checkpoint_every and (e - last_ckpt[0] >= cfg.checkpoint_every or e == t.epochs):
+            save_train_state(out, st, config=resolved, seconds=prev_seconds + time.perf_counter() - t_start)
+            last_ckpt[0] = e
+
+    try:
+        model, hist = train(env_params, model, rule, task, epochs=t.epochs, n_envs=t.n_envs,
+                            n_steps=t.n_steps, seed=cfg.seed, chunk=t.chunk, progress=cfg.progress,
+                            state=state, on_chunk=on_chunk)
+    except TrainingDiverged as e:
+        meta = latest_meta(out)
+        kept = (f"the last good checkpoint ({meta['epoch']} epochs done) is kept in {out / 'train_state'}"
+                if meta else "no checkpoint had been written yet")
+        raise _diverged(e, kept) from None
+    hist["train_seconds"] += prev_seconds
+    hist["env_steps"] = t.epochs * t.n_envs * t.n_steps
+    if "loss" not in hist:  # resumed a finished run: nothing left to train
+        hist["loss"] = np.asarray([log.last.get("loss", float("nan"))])
     if t.polish:
         model, h2 = train(env_params, model, C.build_polish_rule(cfg), task, epochs=1,
                           n_envs=t.polish_n_envs, n_steps=t.polish_n_steps, seed=cfg.seed + 1,
@@ -93,13 +173,7 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         warnings.warn(f"the critic QP stopped short of its tolerance (gap {metrics['qp_gap']:.2g}, relative "
                       f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
                       "trainer.qp_iters or more transitions may help", stacklevel=2)
-    resolved = resolved if resolved is not None else C.to_dict(cfg)
     save_primitive(out, prim, config=resolved, metrics=metrics)
-    with open(out / "history.jsonl", "w") as f:
-        n = len(hist["loss"])
-        for i in range(n):
-            f.write(json.dumps({"epoch": i, **{k: float(v[i]) for k, v in hist.items()
-                                               if isinstance(v, np.ndarray) and len(v) == n}}) + "\n")
     if cfg.figures:
         from hjb_jax import plotting
 

@@ -25,6 +25,29 @@ from hjb_jax import env as envlib
 from hjb_jax.updates import Task, UpdateRule
 
 
+class TrainingDiverged(FloatingPointError):
+    """A NaN or inf appeared in training; ``epoch`` and ``terms`` say where."""
+
+    def __init__(self, epoch: int, terms: list[str]):
+        self.epoch, self.terms = epoch, terms
+        super().__init__(f"non-finite training value at epoch {epoch} (terms: {', '.join(terms)})")
+
+
+def _check_finite(state, infos: dict, e0: int) -> None:
+    """Raise ``TrainingDiverged`` naming the first bad epoch of a chunk and its terms."""
+    import numpy as np
+
+    per_epoch = {k: np.asarray(v).reshape(len(v), -1) for k, v in infos.items()}
+    bad = {k: ~np.all(np.isfinite(v), axis=1) for k, v in per_epoch.items()}
+    flags = np.any(np.stack(list(bad.values())), axis=0) if bad else np.zeros(0, bool)
+    if flags.any():
+        i = int(np.argmax(flags))
+        raise TrainingDiverged(e0 + i, [k for k, b in bad.items() if b[i]])
+    leaves = jax.tree.leaves(eqx.filter(state.model, eqx.is_inexact_array))
+    if not all(bool(jnp.all(jnp.isfinite(v))) for v in leaves):
+        raise TrainingDiverged(e0 + len(next(iter(per_epoch.values()), [])) - 1, ["parameters"])
+
+
 class TrainState(NamedTuple):
     """What a checkpoint holds: model, the rule's state, and the next epoch index."""
 
@@ -103,22 +126,22 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     t0 = time.perf_counter()
     steps_per_epoch = n_envs * n_steps
     bar = tqdm(total=epochs, initial=start, disable=not progress, desc="train", unit="epoch")
-    for e0 in range(start, epochs, c):
-        state, infos = run_chunk(state, keys[e0:e0 + c])
-        infos = jax.tree.map(np.asarray, infos)
-        for k, v in infos.items():
-            history.setdefault(k, []).append(v)
-        loss = float(infos["loss"][-1])
-        if not np.isfinite(loss):
-            bad = [k for k, v in infos.items() if not np.all(np.isfinite(v))]
-            raise FloatingPointError(
-                f"non-finite training value at epoch <= {e0 + c} (terms: {', '.join(bad)})")
-        el = time.perf_counter() - t0
-        bar.update(c)
-        bar.set_postfix(loss=f"{loss:.3g}", sps=f"{(e0 + c - start) * steps_per_epoch / el:.3g}")
-        if on_chunk is not None:
-            on_chunk(state, infos)
-    bar.close()
+    try:
+        for e0 in range(start, epochs, c):
+            new_state, infos = run_chunk(state, keys[e0:e0 + c])
+            infos = jax.tree.map(np.asarray, infos)
+            _check_finite(new_state, infos, e0)
+            state = new_state
+            for k, v in infos.items():
+                history.setdefault(k, []).append(v)
+            loss = float(infos["loss"][-1])
+            el = time.perf_counter() - t0
+            bar.update(c)
+            bar.set_postfix(loss=f"{loss:.3g}", sps=f"{(e0 + c - start) * steps_per_epoch / el:.3g}")
+            if on_chunk is not None:
+                on_chunk(state, infos)
+    finally:
+        bar.close()
     hist = {k: np.concatenate(v) for k, v in history.items()}
     hist["train_seconds"] = time.perf_counter() - t0
     hist["env_steps"] = (epochs - start) * steps_per_epoch

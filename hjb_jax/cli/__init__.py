@@ -17,18 +17,25 @@ def quiet_logs() -> None:
 
 
 def run_cli(fn):
-    """Run ``fn()``; turn config and input errors into one line on stderr and exit code 2."""
+    """Run ``fn()``; turn config and input errors into one line on stderr and exit code 2.
+
+    A diverged training run (NaN or inf) exits with code 3, naming the epoch, the
+    term and the last good checkpoint."""
     from omegaconf.errors import OmegaConfBaseException
 
+    from hjb_jax.checkpoint import CheckpointError
     from hjb_jax.config import ConfigError
     from hjb_jax.primitive import PrimitiveLoadError
 
     quiet_logs()
     try:
         return fn()
-    except (ConfigError, PrimitiveLoadError) as e:
+    except (ConfigError, PrimitiveLoadError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except FloatingPointError as e:  # training diverged: the message names the epoch and the term
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
     except OmegaConfBaseException as e:
         msg = str(e).strip().splitlines()[0]
         print(f"error: {msg}", file=sys.stderr)
