@@ -7,6 +7,7 @@ defaults:
 
 goal: null        # goal primitive directory (hjb-train element=goal ...)
 obstacle: null    # car primitive directory, reused for every car (rotated by pi in -x lanes)
+library: null     # a primitive library (hjb-library list LIB): goal and obstacle are then names in it
 controller: learned   # learned | oracle
 episodes: 100
 seed: 0

@@ -5,6 +5,7 @@ defaults:
   - trainer: default
   - model: gp
   - cost: default
+  - override hydra/launcher: joblib   # --multirun jobs run in parallel on the local cores
   - _self_
 
 discount: 0.1
@@ -19,7 +20,11 @@ hydra:
   run:
     dir: ${out_dir}
   sweep:
-    dir: multirun/train
-    subdir: ${hydra.job.num}
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}-${element.kind}-${model.type}
+  # joblib: n_jobs=-1 uses every core. On a cluster, install hydra-submitit-launcher and pass
+  # hydra/launcher=submitit_slurm (or submitit_local, or ray with hydra-ray-launcher).
+  launcher:
+    n_jobs: -1
   job:
     chdir: false

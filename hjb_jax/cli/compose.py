@@ -1,6 +1,6 @@
 """``hjb-compose``: run a composed controller on a scenario (Hydra); metrics, figures, GIF.
 
-    hjb-compose goal=DIR obstacle=DIR [controller=learned|oracle] [episodes=100] [seed=0]
+    hjb-compose goal=DIR obstacle=DIR [library=LIB] [controller=learned|oracle] [episodes=100] [seed=0]
                 [p=..] [c=..] [V_min=..] [scenario=street_crossing] [scenario.car_speed=..]
                 [out_dir=DIR]
 
@@ -37,6 +37,7 @@ class ComposeConfig:
     scenario: StreetCrossing = field(default_factory=StreetCrossing)
     goal: str | None = None
     obstacle: str | None = None
+    library: str | None = None  # with it, goal and obstacle are primitive names in this library
     controller: str = "learned"
     episodes: int = 100
     seed: int = 0
@@ -108,7 +109,15 @@ def build_controller(cfg: ComposeConfig, scene):
     from hjb_jax.primitive import load_primitive
     from hjb_jax.scenarios import element_specs
 
-    goal, car = load_primitive(cfg.goal), load_primitive(cfg.obstacle)
+    goal_dir, car_dir = cfg.goal, cfg.obstacle
+    if cfg.library:
+        from hjb_jax.library import LibraryError, resolve
+
+        try:
+            goal_dir, car_dir = resolve(cfg.library, cfg.goal), resolve(cfg.library, cfg.obstacle)
+        except LibraryError as e:
+            raise ConfigError(str(e)) from None
+    goal, car = load_primitive(goal_dir), load_primitive(car_dir)
     try:
         specs = element_specs(scene, goal, car)
         return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),

@@ -16,17 +16,35 @@ def _register():
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
+def _sweep_out_dir(cfg_dict) -> None:
+    """In ``--multirun``, each job writes into its own sweep sub-directory
+    (``multirun/train/<time>/<num>-<element>-<model>``) unless ``out_dir`` was
+    given explicitly (then it should interpolate the swept keys)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
+    if hc.mode != RunMode.MULTIRUN:
+        return
+    given = any(o.split("=", 1)[0].lstrip("+~") == "out_dir" for o in hc.overrides.task)
+    if not given:
+        cfg_dict["out_dir"] = hc.runtime.output_dir
+
+
 def _task(cfg_dict):
     from hjb_jax import config as C
     from hjb_jax.pipeline import run
 
+    _sweep_out_dir(cfg_dict)
     cfg = C.from_dict(C.TrainConfig, cfg_dict)
     metrics = run(cfg, cfg.out_dir, resolved=cfg_dict)
     keys = ("value_rel_rmse", "policy_cosine", "policy_rel_error", "hjb_residual", "train_seconds",
             "wall_seconds", "env_steps", "reference")
     print(json.dumps({k: metrics[k] for k in keys if k in metrics}))
-    print(f"wrote {os.path.abspath(cfg.out_dir)} (metrics.json, primitive.json, model/, value.png, "
-          "policy.png, setup.png)")
+    out = os.path.abspath(cfg.out_dir)
+    files = [f for f in ("metrics.json", "primitive.json", "model/", "history.jsonl", "value.png", "policy.png",
+                         "setup.png") if os.path.exists(os.path.join(out, f))]
+    print(f"wrote {out} ({', '.join(files)})")
     return metrics
 
 
