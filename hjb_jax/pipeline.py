@@ -7,6 +7,7 @@ plain function so that tests and scripts can call it in-process.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -16,11 +17,12 @@ import numpy as np
 
 from hjb_jax import config as C
 from hjb_jax import env as envlib
+from hjb_jax import geometry
 from hjb_jax import reference as ref
 from hjb_jax.checkpoint import latest_meta, load_train_state, save_train_state
 from hjb_jax.evaluate import compare, hjb_residual
 from hjb_jax.primitive import Primitive, save_primitive
-from hjb_jax.train import TrainingDiverged, TrainState, train
+from hjb_jax.train import TrainingDiverged, TrainState, stack, train, unstack
 from hjb_jax.updates import Task
 
 
@@ -80,7 +82,6 @@ class _History:
 
 def _initial_state(cfg: C.TrainConfig, out: Path, model, rule, resolved: dict):
     """The fresh ``TrainState``, or with ``resume=true`` the checkpoint in ``out`` (and its seconds)."""
-    import shutil
     import warnings
 
     fresh = TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
@@ -155,6 +156,12 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         hist["env_steps"] += h2["env_steps"]
         for k in ("qp_converged", "qp_gap", "qp_dual"):
             hist[k] = h2[k]
+    return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
+
+
+def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict, resolved: dict,
+            t_start: float) -> dict:
+    """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json."""
     jax.block_until_ready(model)
     prim = Primitive(model=model, shape=shape, velocity=env_params.dynamics.velocity,
                      cost=env_params.cost, discount=jnp.float32(cfg.discount),
@@ -181,3 +188,83 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     metrics["wall_seconds"] = time.perf_counter() - t_start
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+# Element keys that may differ inside one batch (everything else must be equal).
+BATCH_KEYS = ("width", "height", "radius", "vertices", "velocity", "polygon_seed", "role")
+
+
+def _check_batch(cfgs: list[C.TrainConfig]) -> None:
+    from hjb_jax.checkpoint import _diff
+
+    if not cfgs:
+        raise C.ConfigError("run_batch needs at least one config")
+    ref_d = C.to_dict(cfgs[0])
+    for k in BATCH_KEYS:
+        ref_d["element"].pop(k)
+    for i, cfg in enumerate(cfgs[1:], 1):
+        d = C.to_dict(cfg)
+        for k in BATCH_KEYS:
+            d["element"].pop(k)
+        diff = _diff(ref_d, d)
+        if diff:
+            raise C.ConfigError(f"run_batch: config {i} differs from config 0 in {diff[0]}; a batch may "
+                                f"differ only in element.{{{', '.join(BATCH_KEYS)}}}")
+    for i, cfg in enumerate(cfgs):
+        if cfg.resume:
+            raise C.ConfigError(f"run_batch: config {i} has resume=true; batched runs do not checkpoint "
+                                "(train the element alone to resume it)")
+        if cfg.trainer.polish:
+            raise C.ConfigError(f"run_batch: config {i} has trainer.polish=true, which batched runs lack")
+
+
+def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = None) -> list[dict]:
+    """Train B elements in one vmapped program; write one primitive per element.
+
+    The configs may differ only in the element's size, vertices (same count),
+    velocity and role (``BATCH_KEYS``); the model type, trainer, cost, discount
+    and seed are shared. Element ``b`` sees the same epoch keys as a separate
+    ``run(cfgs[b])``, so its result matches that run up to float round-off. Each
+    output directory gets what ``run`` writes; ``metrics.json`` also records
+    ``batch_size`` and ``batch_train_seconds`` (the wall time of the whole batch;
+    ``train_seconds`` is that divided by B).
+
+    Returns:
+        the B metrics dicts.
+    """
+    t_start = time.perf_counter()
+    cfgs = [C.validate(c) for c in cfgs]
+    _check_batch(cfgs)
+    outs = [Path(d) for d in (out_dirs or [c.out_dir for c in cfgs])]
+    if len(outs) != len(cfgs) or len({o.resolve() for o in outs}) != len(outs):
+        raise C.ConfigError(f"run_batch: need {len(cfgs)} distinct output directories (got {len(outs)})")
+    shapes = [C.build_shape(c.element) for c in cfgs]
+    kinds = {(type(s).__name__, tuple(s.vertices.shape) if isinstance(s, geometry.Polygon) else ())
+             for s in shapes}
+    if len(kinds) != 1:
+        raise C.ConfigError(f"run_batch: every element must have the same shape kind and vertex count "
+                            f"(got {sorted(kinds)})")
+    envs = [C.build_env(c, s) for c, s in zip(cfgs, shapes)]
+    cfg0, t = cfgs[0], cfgs[0].trainer
+    model = C.build_model(cfg0)
+    rule = C.build_rule(cfg0)
+    B = len(cfgs)
+    tasks = [Task(e.cost, jnp.float32(c.discount)) for e, c in zip(envs, cfgs)]
+    models, hist = train(stack(envs), stack([model] * B), rule, stack(tasks), epochs=t.epochs,
+                         n_envs=t.n_envs, n_steps=t.n_steps, seed=cfg0.seed, chunk=t.chunk,
+                         progress=cfg0.progress, batched=True)
+    jax.block_until_ready(models)
+    batch_seconds = hist["train_seconds"]
+    results = []
+    for b, (cfg, out, shape, env_params, m) in enumerate(zip(cfgs, outs, shapes, envs, unstack(models, B))):
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(out / "train_state", ignore_errors=True)
+        h = {k: v[:, b] for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 2}
+        h.update(train_seconds=batch_seconds / B, env_steps=t.epochs * t.n_envs * t.n_steps)
+        log = _History(out / "history.jsonl", 0)
+        log.append(t.epochs, {k: v for k, v in h.items() if isinstance(v, np.ndarray)})
+        metrics = _finish(cfg, out, m, shape, env_params, h, C.to_dict(cfg), t_start)
+        metrics.update(batch_size=B, batch_train_seconds=batch_seconds)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        results.append(metrics)
+    return results

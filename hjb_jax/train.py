@@ -56,11 +56,14 @@ class TrainState(NamedTuple):
     epoch: jax.Array
 
 
-def make_epoch(env_params: envlib.EnvParams, rule: UpdateRule, task: Task, n_envs: int,
-               n_steps: int) -> Callable:
-    """The scan body of one epoch: ``(TrainState, key) -> (TrainState, info)``."""
+def epoch_fn(rule: UpdateRule, n_envs: int, n_steps: int) -> Callable:
+    """One epoch as a pure function ``(env_params, task, TrainState, key) -> (TrainState, info)``.
 
-    def epoch(state: TrainState, key):
+    The element (``env_params``, ``task``) is an argument, so that ``jax.vmap``
+    over it trains a batch of elements in one call (``train(..., batched=True)``).
+    """
+
+    def epoch(env_params, task, state: TrainState, key):
         tr = envlib.flatten(envlib.rollout_explore(env_params, key, n_envs, n_steps))
         model, rs, info = rule.update(state.model, state.rule_state, tr, task, state.epoch)
         info = dict(info)
@@ -68,6 +71,28 @@ def make_epoch(env_params: envlib.EnvParams, rule: UpdateRule, task: Task, n_env
         return TrainState(model, rs, state.epoch + 1), info
 
     return epoch
+
+
+def make_epoch(env_params: envlib.EnvParams, rule: UpdateRule, task: Task, n_envs: int,
+               n_steps: int) -> Callable:
+    """The scan body of one epoch: ``(TrainState, key) -> (TrainState, info)``."""
+    f = epoch_fn(rule, n_envs, n_steps)
+    return lambda state, key: f(env_params, task, state, key)
+
+
+def init_state(model, rule: UpdateRule) -> TrainState:
+    """The ``TrainState`` at epoch 0."""
+    return TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
+
+
+def stack(trees: list):
+    """Stack pytrees of the same structure along a new leading axis (static leaves must agree)."""
+    return jax.tree.map(lambda *a: jnp.stack(a) if eqx.is_array(a[0]) else a[0], *trees)
+
+
+def unstack(tree, n: int) -> list:
+    """Inverse of :func:`stack`: ``n`` pytrees."""
+    return [jax.tree.map(lambda a, i=i: a[i] if eqx.is_array(a) else a, tree) for i in range(n)]
 
 
 def _chunk_size(epochs: int, target: int) -> int:
@@ -81,7 +106,7 @@ def _chunk_size(epochs: int, target: int) -> int:
 
 def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, epochs: int,
           n_envs: int, n_steps: int, seed: int = 0, chunk: int = 50, progress: bool = True,
-          state: TrainState | None = None, on_chunk: Callable | None = None):
+          state: TrainState | None = None, on_chunk: Callable | None = None, batched: bool = False):
     """Train ``model`` and return ``(model, history)``.
 
     Args:
@@ -95,6 +120,10 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
         progress: show a tqdm bar (epoch, loss, env steps/s, ETA).
         state: resume from this ``TrainState`` (its ``epoch`` says where).
         on_chunk: ``on_chunk(state, infos)`` after every chunk (checkpoints, logs).
+        batched: ``env_params``, ``task`` and ``model`` (or ``state``) carry a leading
+            batch axis of B elements (see :func:`stack`): one vmapped program trains
+            all B with the same epoch keys as B separate runs; diagnostics get shape
+            ``(epochs, B)``.
 
     Returns:
         the trained model and a dict of per-epoch diagnostics (NumPy arrays),
@@ -104,10 +133,15 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     from tqdm.auto import tqdm
 
     if state is None:
-        state = TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
+        state = eqx.filter_vmap(lambda m: init_state(m, rule))(model) if batched else init_state(model, rule)
     keys = jax.random.split(jax.random.PRNGKey(seed), epochs)
     c = _chunk_size(epochs, chunk)
-    body = make_epoch(env_params, rule, task, n_envs, n_steps)
+    f = epoch_fn(rule, n_envs, n_steps)
+    if batched:
+        fb = jax.vmap(f, in_axes=(0, 0, 0, None))
+        body = lambda s, k: fb(env_params, task, s, k)  # noqa: E731
+    else:
+        body = lambda s, k: f(env_params, task, s, k)  # noqa: E731
     # The scan carry holds arrays only (an MLP's activation function is a static leaf).
     _, static = eqx.partition(state, eqx.is_array)
 
@@ -119,12 +153,12 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     def run_chunk(s, ks):
         dyn, info = jax.lax.scan(scan_body, eqx.filter(s, eqx.is_array), ks)
         return eqx.combine(dyn, static), info
-    start = int(state.epoch)
+    start = int(jnp.max(state.epoch))
     if start % c:
         raise ValueError(f"resume epoch {start} is not a multiple of the chunk size {c}")
     history: dict[str, list] = {}
     t0 = time.perf_counter()
-    steps_per_epoch = n_envs * n_steps
+    steps_per_epoch = n_envs * n_steps * (int(state.epoch.shape[0]) if batched else 1)
     bar = tqdm(total=epochs, initial=start, disable=not progress, desc="train", unit="epoch")
     try:
         for e0 in range(start, epochs, c):
@@ -134,7 +168,7 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
             state = new_state
             for k, v in infos.items():
                 history.setdefault(k, []).append(v)
-            loss = float(infos["loss"][-1])
+            loss = float(np.max(infos["loss"][-1]))
             el = time.perf_counter() - t0
             bar.update(c)
             bar.set_postfix(loss=f"{loss:.3g}", sps=f"{(e0 + c - start) * steps_per_epoch / el:.3g}")
