@@ -169,6 +169,7 @@ def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict,
                      kind=cfg.element.role)
     metrics = evaluate_primitive(prim, env_params, cfg)
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
+                    "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
                     "trainer": cfg.trainer.name})
     for k in ("qp_converged", "qp_gap", "qp_dual"):
@@ -260,7 +261,8 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
         out.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(out / "train_state", ignore_errors=True)
         h = {k: v[:, b] for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 2}
-        h.update(train_seconds=batch_seconds / B, env_steps=t.epochs * t.n_envs * t.n_steps)
+        h.update(train_seconds=batch_seconds / B, env_steps=t.epochs * t.n_envs * t.n_steps,
+                 compile_seconds=hist["compile_seconds"])
         log = _History(out / "history.jsonl", 0)
         log.append(t.epochs, {k: v for k, v in h.items() if isinstance(v, np.ndarray)})
         metrics = _finish(cfg, out, m, shape, env_params, h, C.to_dict(cfg), t_start)

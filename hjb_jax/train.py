@@ -106,7 +106,8 @@ def _chunk_size(epochs: int, target: int) -> int:
 
 def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, epochs: int,
           n_envs: int, n_steps: int, seed: int = 0, chunk: int = 50, progress: bool = True,
-          state: TrainState | None = None, on_chunk: Callable | None = None, batched: bool = False):
+          state: TrainState | None = None, on_chunk: Callable | None = None, batched: bool = False,
+          on_compiled: Callable | None = None):
     """Train ``model`` and return ``(model, history)``.
 
     Args:
@@ -120,6 +121,8 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
         progress: show a tqdm bar (epoch, loss, env steps/s, ETA).
         state: resume from this ``TrainState`` (its ``epoch`` says where).
         on_chunk: ``on_chunk(state, infos)`` after every chunk (checkpoints, logs).
+        on_compiled: ``on_compiled(compile_seconds)`` once the program is compiled,
+            before the first epoch runs (benchmarks start their clocks there).
         batched: ``env_params``, ``task`` and ``model`` (or ``state``) carry a leading
             batch axis of B elements (see :func:`stack`): one vmapped program trains
             all B with the same epoch keys as B separate runs; diagnostics get shape
@@ -127,7 +130,8 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
 
     Returns:
         the trained model and a dict of per-epoch diagnostics (NumPy arrays),
-        with ``env_steps`` and ``train_seconds``.
+        with ``env_steps``, ``train_seconds`` (compilation included) and
+        ``compile_seconds`` (the ahead-of-time compilation alone).
     """
     import numpy as np
     from tqdm.auto import tqdm
@@ -159,6 +163,12 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     history: dict[str, list] = {}
     t0 = time.perf_counter()
     steps_per_epoch = n_envs * n_steps * (int(state.epoch.shape[0]) if batched else 1)
+    # Compile ahead of time, so that the compile time is reported on its own.
+    if start < epochs:
+        run_chunk = run_chunk.lower(state, keys[start:start + c]).compile()
+    compile_seconds = time.perf_counter() - t0
+    if on_compiled is not None:
+        on_compiled(compile_seconds)
     bar = tqdm(total=epochs, initial=start, disable=not progress, desc="train", unit="epoch")
     try:
         for e0 in range(start, epochs, c):
@@ -169,7 +179,7 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
             for k, v in infos.items():
                 history.setdefault(k, []).append(v)
             loss = float(np.max(infos["loss"][-1]))
-            el = time.perf_counter() - t0
+            el = max(time.perf_counter() - t0 - compile_seconds, 1e-9)
             bar.update(c)
             bar.set_postfix(loss=f"{loss:.3g}", sps=f"{(e0 + c - start) * steps_per_epoch / el:.3g}")
             if on_chunk is not None:
@@ -178,6 +188,7 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
         bar.close()
     hist = {k: np.concatenate(v) for k, v in history.items()}
     hist["train_seconds"] = time.perf_counter() - t0
+    hist["compile_seconds"] = compile_seconds
     hist["env_steps"] = (epochs - start) * steps_per_epoch
     return state.model, hist
 

@@ -1,0 +1,192 @@
+"""Learner time-to-quality on the static 4x2 rectangle (``cost.q=0.5``, ``discount=0.1``).
+
+    python experiments/bench_learners.py [--learners gp,paper,mlp,ppo,sb3] [--repeats 5] [--cap 60]
+
+For each learner: the wall-clock time until the mean policy cosine reaches 0.95
+*and* the V relative RMSE reaches 0.05, against Eq. (8) on the 0.1-spacing
+grid of the radius-5 disc outside the element. Compilation is timed on its own
+and excluded; so is the time spent evaluating (the clock stops while the
+evaluation hook runs). Iterative learners are evaluated after every chunk of
+epochs (HJB) or every evaluation point (PPO) and stopped at the targets or at
+``--cap`` seconds of training. A learner that reaches the targets is repeated
+``--repeats`` times (seeds 0..) and the median is reported; one that does not
+is reported as "not reached" with its best figures from one capped run.
+
+Learners:
+- ``gp``: HJB-GP, default trainer (one maximal-subsolution epoch: a single
+  point on the curve, so its time is the whole training run);
+- ``paper``: HJB-GP with the paper's protocol (Adam on Eq. (6));
+- ``mlp``: HJB-MLP, its default trainer;
+- ``ppo``: brax PPO (``trainer=ppo``) through the brax face of the element env;
+- ``sb3``: Stable-Baselines3 PPO, when the ``[sb3]`` extra is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+COS, RMSE = 0.95, 0.05
+
+
+class _Stop(Exception):
+    pass
+
+
+def _cfg(learner: str, seed: int):
+    from omegaconf import OmegaConf
+
+    from hjb_jax import config as C
+
+    cfg = C.TrainConfig()
+    cfg.seed, cfg.discount, cfg.progress, cfg.figures = seed, 0.1, False, False
+    root = Path(__file__).resolve().parents[1] / "conf" / "trainer"
+    name = {"gp": "default", "paper": "paper", "mlp": "mlp", "ppo": "ppo"}[learner]
+    t = OmegaConf.to_container(OmegaConf.load(root / f"{name}.yaml"))
+    cfg.trainer = C.from_dict(C.TrainerConfig, t, "trainer.")
+    if learner == "mlp":
+        cfg.model.type = "mlp"
+    return C.validate(cfg)
+
+
+def _evaluator(cfg):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from hjb_jax import config as C
+    from hjb_jax import reference as ref
+    from hjb_jax.evaluate import compare
+
+    shape = C.build_shape(cfg.element)
+    fn, _ = ref.reference(shape, np.zeros(2), cfg.cost.q, cfg.discount)
+    grid = ref.evaluation_grid(shape, cfg.env.eval_radius, spacing=0.1)
+    Vr, ur = fn(grid)
+    grid = jnp.asarray(grid)
+
+    @eqx.filter_jit
+    def ev(model):
+        m = compare(model.value(grid), model.policy(grid), Vr, ur)
+        return m["value_rel_rmse"], m["policy_cosine"]
+
+    return lambda model: tuple(float(v) for v in ev(model))
+
+
+def run_hjb(learner: str, seed: int, cap: float) -> dict:
+    """One run of an HJB learner with the evaluation hook; returns its trace and times."""
+    import jax.numpy as jnp
+
+    from hjb_jax import config as C
+    from hjb_jax.train import train
+    from hjb_jax.updates import Task
+
+    cfg = _cfg(learner, seed)
+    env = C.build_env(cfg)
+    model = C.build_model(cfg)
+    ev = _evaluator(cfg)
+    ev(model)  # compile the evaluator outside the clock
+    t = cfg.trainer
+    trace, clock = [], {"start": None, "paused": 0.0, "compile": float("nan")}
+
+    def compiled(seconds):
+        clock["compile"], clock["start"] = seconds, time.perf_counter()
+
+    def hook(state, infos):
+        now = time.perf_counter()
+        el = now - clock["start"] - clock["paused"]
+        rmse, cos = ev(state.model)
+        trace.append({"seconds": el, "env_steps": int(state.epoch) * t.n_envs * t.n_steps, "rmse": rmse,
+                      "cos": cos})
+        clock["paused"] += time.perf_counter() - now
+        if (cos >= COS and rmse <= RMSE) or el >= cap:
+            raise _Stop
+
+    try:
+        train(env, model, C.build_rule(cfg), Task(env.cost, jnp.float32(cfg.discount)), epochs=t.epochs,
+              n_envs=t.n_envs, n_steps=t.n_steps, seed=seed, chunk=t.chunk, progress=False, on_chunk=hook,
+              on_compiled=compiled)
+    except _Stop:
+        pass
+    return {"trace": trace, "compile_seconds": clock["compile"]}
+
+
+def reached(trace: list[dict]) -> dict | None:
+    for p in trace:
+        if p["cos"] >= COS and p["rmse"] <= RMSE:
+            return p
+    return None
+
+
+def bench(learner: str, repeats: int, cap: float) -> dict:
+    runner = {"gp": run_hjb, "paper": run_hjb, "mlp": run_hjb}.get(learner)
+    if runner is None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_ppo_hook import run_ppo, run_sb3  # noqa: F401  (added with the PPO baseline)
+
+        runner = {"ppo": run_ppo, "sb3": run_sb3}[learner]
+    runs = []
+    for seed in range(repeats):
+        r = runner(learner, seed, cap)
+        hit = reached(r["trace"])
+        runs.append({**r, "hit": hit})
+        print(f"  {learner} seed {seed}: " + (f"reached in {hit['seconds']:.1f} s, {hit['env_steps']:,} steps"
+                                               if hit else "not reached (best cos "
+                                               f"{max(p['cos'] for p in r['trace']):.3f})"), flush=True)
+        if hit is None:
+            break
+    hits = [r["hit"] for r in runs if r["hit"]]
+    out = {"learner": learner, "runs": len(runs), "compile_seconds": float(np.median([r["compile_seconds"]
+                                                                                      for r in runs]))}
+    if len(hits) == len(runs):
+        out.update(reached=True, seconds=float(np.median([h["seconds"] for h in hits])),
+                   env_steps=int(np.median([h["env_steps"] for h in hits])),
+                   rmse=float(np.median([h["rmse"] for h in hits])), cos=float(np.median([h["cos"] for h in hits])))
+    else:
+        last = runs[-1]["trace"][-1]
+        best = max(runs[-1]["trace"], key=lambda p: p["cos"])
+        out.update(reached=False, seconds=last["seconds"], env_steps=last["env_steps"], rmse=best["rmse"],
+                   cos=best["cos"])
+    return out
+
+
+def table(results: list[dict], cap: float) -> str:
+    gp = next((r for r in results if r["learner"] == "gp" and r["reached"]), None)
+    lines = ["| learner | reached cos>=0.95 & rmse<=0.05 | time s (median) | env steps | V rel. RMSE | "
+             "cosine | compile s | runs | GP speedup |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        ratio = (f"{r['seconds'] / gp['seconds']:.1f}x" if gp and r["reached"] and r is not gp
+                 else (f">{r['seconds'] / gp['seconds']:.1f}x" if gp and not r["reached"] else "-"))
+        lines.append(f"| {r['learner']} | {'yes' if r['reached'] else f'no (cap {cap:.0f} s)'} | "
+                     f"{r['seconds']:.1f} | {r['env_steps']:,} | {r['rmse']:.3f} | {r['cos']:.3f} | "
+                     f"{r['compile_seconds']:.1f} | {r['runs']} | {ratio} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--learners", default="gp,paper,mlp")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--cap", type=float, default=60.0, help="training seconds before an iterative run stops")
+    ap.add_argument("--json", default="experiments/out/bench_learners.json")
+    a = ap.parse_args(argv)
+    import jax
+
+    results = []
+    for learner in a.learners.split(","):
+        print(f"{learner}:", flush=True)
+        results.append(bench(learner, a.repeats, a.cap))
+    out = Path(a.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": f"{platform.processor() or platform.machine()}, jax {jax.__version__}",
+                               "results": results}, indent=2))
+    print("\n" + table(results, a.cap))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
