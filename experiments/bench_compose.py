@@ -1,4 +1,4 @@
-"""Time one jitted composer step (Eq. (12) of MATH.md) on the street crossing: p50 / p99.
+"""Time one jitted composer step and whole closed-loop episodes (Eq. (12) of MATH.md) on the street crossing: p50 / p99.
 
     python experiments/bench_compose.py [--goal DIR --obstacle DIR] [--cars-per-lane 4] [--n 2000]
 
@@ -80,6 +80,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--obstacle")
     ap.add_argument("--cars-per-lane", type=int, default=4)
     ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--episodes", type=int, default=100, help="closed-loop episodes (vmapped seeds)")
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     a = ap.parse_args(argv)
 
@@ -136,6 +137,23 @@ def main(argv=None) -> dict:
     out.update(res)
     tb = _time_all({"vmap256": (f_b, (agents, carsB))}, n=max(a.n // 20, 20))["vmap256"]
     out["vmap256_per_step_us"] = round(tb["p50_us"] / B, 2)
+    # Closed loop: whole street-crossing episodes, vmapped over 100 seeds (median of 5 calls).
+    ep_keys = jax.random.split(jax.random.PRNGKey(2), a.episodes)
+    for name, ctrl in (("learned", comp), ("oracle", orc)):
+        f_roll = jax.jit(lambda k, c=ctrl: S.rollout_batch(scene, c, k))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f_roll(ep_keys))
+        compile_s = time.perf_counter() - t0
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f_roll(ep_keys))
+            ts.append(time.perf_counter() - t0)
+        med = float(np.median(ts))
+        out[f"closed_loop_{name}"] = {"episodes": a.episodes, "steps_per_episode": int(scene.horizon),
+                                      "seconds": med, "episodes_per_s": a.episodes / med,
+                                      "steps_per_s": a.episodes * int(scene.horizon) / med,
+                                      "compile_seconds": compile_s - med}
     out["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
     if a.out:
