@@ -1,33 +1,175 @@
-"""``make bench``: run the benchmark scripts in one invocation and print their tables.
+"""``make bench``: every benchmark in one invocation; one markdown table, printed last.
 
-Each script measures its candidate against its baseline in the same process
-(ratios, not absolute timings, are the comparable figures on a shared machine).
-So far: the QCQP solver against piqp, and the composer step latency.
+    python experiments/bench.py [--quick] [--readme] [--skip NAME ...]
+
+Runs, each in its own process (so one's compile cache or threads never help
+another) and each measuring its candidate against its baseline in that same
+process (ratios are the comparable figures on a shared machine):
+
+- ``bench_learners.py``: time to policy cosine 0.95 and V rel. RMSE 0.05 on the
+  static rectangle: HJB-GP (default, paper protocol), HJB-MLP, brax PPO, SB3 PPO
+  (when the ``[sb3]`` extra is installed);
+- ``bench_env.py``: env steps/s, vmapped element env against gymnasium's vector env;
+- ``bench_qcqp.py``: vmapped ``qcqp.solve`` (M = 1, 8, 32) against piqp;
+- ``bench_compose.py``: composer step p50/p99 with 8 obstacles; closed-loop
+  street-crossing episodes/s over 100 vmapped seeds;
+- ``bench_scaling.py``: GP training step and prediction against base points.
+
+Writes ``experiments/out/bench.json`` and ``experiments/out/bench.md``; with
+``--readme`` the README's benchmark section (between the ``bench:start`` /
+``bench:end`` markers) is replaced by that table.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+OUT = HERE / "out"
+ROOT = HERE.parent
 
 
-def machine() -> str:
-    sys.path.insert(0, str(HERE))
-    from bench_qcqp import machine as info
+def machine() -> dict:
+    import jax
 
-    m = info()
-    return ", ".join(f"{k} {v}" for k, v in m.items())
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
+            "device": str(jax.devices()[0].device_kind), "python": platform.python_version()}
 
 
-def main() -> int:
-    print(f"machine: {machine()}", flush=True)
-    rc = 0
-    for script in ("bench_qcqp.py", "bench_compose.py"):
-        print(f"\n## {script}", flush=True)
-        rc |= subprocess.call([sys.executable, str(HERE / script)])
+def _has_sb3() -> bool:
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def scripts(quick: bool) -> dict[str, list[str]]:
+    learners = "gp,paper,mlp,ppo" + (",sb3" if _has_sb3() else "")
+    q = quick
+    return {
+        "learners": ["bench_learners.py", "--learners", learners, "--repeats", "1" if q else "5",
+                     "--cap", "20" if q else "45", "--json", str(OUT / "bench_learners.json")],
+        "env": ["bench_env.py", "--json", str(OUT / "bench_env.json")] + (["--quick"] if q else []),
+        "qcqp": ["bench_qcqp.py", "--out", str(OUT / "bench_qcqp.json")]
+        + (["--n", "2000", "--n-piqp", "100", "--repeats", "2", "--piqp-repeats", "1"] if q else []),
+        "compose": ["bench_compose.py", "--out", str(OUT / "bench_compose.json")] + (["--n", "300"] if q else []),
+        "scaling": ["bench_scaling.py", "--json", str(OUT / "bench_scaling.json")]
+        + (["--ns", "128", "256", "--repeats", "2"] if q else []),
+    }
+
+
+def _load(name: str) -> dict | None:
+    p = OUT / {"qcqp": "bench_qcqp.json", "compose": "bench_compose.json"}.get(name, f"bench_{name}.json")
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def table(m: dict, seconds: dict) -> str:
+    L = ["| benchmark | hjb_jax | baseline | ratio | goal |", "|---|---|---|---|---|"]
+    lr = _load("learners")
+    if lr:
+        res = {r["learner"]: r for r in lr["results"]}
+        gp = res.get("gp")
+        names = {"gp": "HJB-GP default", "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP",
+                 "ppo": "brax PPO", "sb3": "SB3 PPO"}
+        for k, r in res.items():
+            t = (f"{r['seconds']:.1f} s, {r['env_steps']:,} steps" if r["reached"]
+                 else f"not reached in {r['seconds']:.0f} s (cos {r['cos']:.3f}, rmse {r['rmse']:.3f})")
+            if k == "gp":
+                L.append(f"| time to cos 0.95 & rmse 0.05: {names[k]} (compile {r['compile_seconds']:.0f} s "
+                         f"apart) | {t} | | | |")
+                continue
+            ratio = (f"{r['seconds'] / gp['seconds']:.1f}x" if gp and gp["reached"] and r["reached"] else
+                     (f">{r['seconds'] / gp['seconds']:.1f}x" if gp and gp["reached"] else "n/a"))
+            goal = {"ppo": ">= 10x", "sb3": ">= 100x"}.get(k, "")
+            L.append(f"| time to target: {names[k]} vs HJB-GP | HJB-GP {gp['seconds']:.1f} s | {t} | {ratio} | "
+                     f"{goal} |")
+    env = _load("env")
+    if env:
+        L.append(f"| env steps/s: vmapped element env ({env['n_envs']} envs) vs gymnasium "
+                 f"{env['gym_kind']} ({env['gym_n_envs']} envs) | {env['jax_steps_per_s']:,.0f} | "
+                 f"{env['gym_steps_per_s']:,.0f} | {env['ratio']:.0f}x | >= 50x |")
+    q = _load("qcqp")
+    if q:
+        for row in q["results"]:
+            L.append(f"| QCQP problems/s, M = {row['M']}: vmapped `qcqp.solve` vs piqp per problem | "
+                     f"{row['jax']['rate']:,.0f} | {row['piqp']['rate']:,.0f} | {row['ratio_vs_piqp']:.1f}x | >= 4x |")
+    c = _load("compose")
+    if c:
+        s = c["step_const"]
+        L.append(f"| composer step, {c['n_obstacles']} obstacles (jitted, p50 / p99) | {s['p50_us']:.0f} / "
+                 f"{s['p99_us']:.0f} us | oracle {c['oracle_step']['p50_us']:.0f} us | | <= 200 us |")
+        for k in ("learned", "oracle"):
+            cl = c.get(f"closed_loop_{k}")
+            if cl:
+                L.append(f"| closed loop, {k}: street-crossing episodes/s ({cl['episodes']} vmapped seeds x "
+                         f"{cl['steps_per_episode']} steps) | {cl['episodes_per_s']:,.0f} | | | |")
+    sc = _load("scaling")
+    if sc:
+        rows = sc["rows"]
+        L.append(f"| GP scaling {rows[0]['n_base']} -> {rows[-1]['n_base']} base points: training step | "
+                 f"{rows[0]['step_seconds']:.2f} -> {rows[-1]['step_seconds']:.2f} s | | "
+                 f"n^{sc['step_exponent']:.2f} | |")
+        L.append(f"| GP scaling: prediction of 10,000 points | {rows[0]['predict_seconds'] * 1e3:.1f} -> "
+                 f"{rows[-1]['predict_seconds'] * 1e3:.1f} ms | | n^{sc['predict_exponent']:.2f} | |")
+    head = (f"Measured by `make bench` on {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['device']}), "
+            f"Python {m['python']}; {time.strftime('%Y-%m-%d')}; total {sum(seconds.values()):.0f} s "
+            f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}). Medians of 5 repeats unless stated; "
+            "compile time excluded and reported apart.")
+    return head + "\n\n" + "\n".join(L)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes: checks the scripts run")
+    ap.add_argument("--readme", action="store_true", help="write the table into README.md")
+    ap.add_argument("--skip", nargs="*", default=[])
+    a = ap.parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    m = machine()
+    print(f"machine: {m}", flush=True)
+    seconds, rc = {}, 0
+    for name, cmd in scripts(a.quick).items():
+        if name in a.skip:
+            continue
+        print(f"\n## {name}: {' '.join(cmd)}", flush=True)
+        t0 = time.perf_counter()
+        r = subprocess.call([sys.executable, str(HERE / cmd[0]), *cmd[1:]], cwd=ROOT)
+        seconds[name] = time.perf_counter() - t0
+        if r != 0:
+            print(f"[bench] {name} failed (exit {r})", flush=True)
+            rc |= r
+    md = table(m, seconds)
+    (OUT / "bench.md").write_text(md + "\n")
+    (OUT / "bench.json").write_text(json.dumps({"machine": m, "seconds": seconds,
+                                                **{k: _load(k) for k in scripts(False)}}, indent=2))
+    if a.readme:
+        readme = ROOT / "README.md"
+        text = readme.read_text()
+        s, e = "<!-- bench:start -->", "<!-- bench:end -->"
+        if s in text and e in text:
+            text = text[: text.index(s) + len(s)] + "\n" + md + "\n" + text[text.index(e):]
+            readme.write_text(text)
+            print("[bench] README.md benchmark table updated", flush=True)
+        else:
+            print("[bench] README.md has no bench:start/bench:end markers; not updated", flush=True)
+            rc |= 1
+    print("\n" + md)
     return rc
 
 

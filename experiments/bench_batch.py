@@ -53,10 +53,10 @@ def configs(model: str, B: int, vary: str, budget: float):
 
 
 def _mlp_trainer() -> dict:
-    import yaml
+    from omegaconf import OmegaConf
 
     path = Path(__file__).resolve().parents[1] / "conf" / "trainer" / "mlp.yaml"
-    return yaml.safe_load(path.read_text())
+    return OmegaConf.to_container(OmegaConf.load(path))
 
 
 def main(argv=None) -> int:
@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--B", type=int, default=8)
     ap.add_argument("--vary", choices=("width", "speed"), default="width")
     ap.add_argument("--budget", type=float, default=1.0, help="fraction of the default trainer's budget")
+    ap.add_argument("--method", choices=("auto", "vmap", "map"), default="auto")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     import jax
@@ -78,12 +79,13 @@ def main(argv=None) -> int:
         seq = [run(copy.deepcopy(c), tmp / f"seq{i}") for i, c in enumerate(cfgs)]
         t_seq = time.perf_counter() - t0
         t0 = time.perf_counter()
-        bat = run_batch([copy.deepcopy(c) for c in cfgs], [tmp / f"bat{i}" for i in range(a.B)])
+        bat = run_batch([copy.deepcopy(c) for c in cfgs], [tmp / f"bat{i}" for i in range(a.B)],
+                        batch_method=a.method)
         t_bat = time.perf_counter() - t0
     def col(ms, k):
         return f"{np.mean([m.get(k, np.nan) for m in ms]):.3f}"
 
-    res = {"model": a.model, "B": a.B, "vary": a.vary, "budget": a.budget,
+    res = {"model": a.model, "B": a.B, "method": bat[0]["batch_method"], "vary": a.vary, "budget": a.budget,
            "sequential_seconds": t_seq, "batched_seconds": t_bat, "speedup": t_seq / t_bat,
            "sequential": seq, "batched": bat,
            "machine": f"{platform.processor() or platform.machine()}, jax {jax.__version__}, "
@@ -94,7 +96,8 @@ def main(argv=None) -> int:
     print("| mode | wall s | mean V rel. RMSE | mean policy cosine |")
     print("|---|---|---|---|")
     print(f"| {a.B} sequential `run` | {t_seq:.1f} | {col(seq, 'value_rel_rmse')} | {col(seq, 'policy_cosine')} |")
-    print(f"| one `run_batch` | {t_bat:.1f} | {col(bat, 'value_rel_rmse')} | {col(bat, 'policy_cosine')} |")
+    print(f"| one `run_batch` ({res['method']}) | {t_bat:.1f} | {col(bat, 'value_rel_rmse')} | "
+          f"{col(bat, 'policy_cosine')} |")
     print(f"\nspeedup {t_seq / t_bat:.2f}x")
     return 0
 

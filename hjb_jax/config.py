@@ -89,6 +89,10 @@ class TrainerConfig:
     polish: bool = False
     polish_n_envs: int = 800
     polish_n_steps: int = 50
+    # distill (MLP default): maximal subsolution in the GP basis of ``model``'s GP fields, then Adam
+    fit_steps: int = 3000
+    fit_batch: int = 4096
+    w_grad: float = 1.0
     # first-order rules
     lr: float = 1e-3
     lr_end: float = 1e-4
@@ -219,15 +223,17 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _int_at_least("model.width", m.width, 1)
     _int_at_least("model.depth", m.depth, 1)
     t = cfg.trainer
-    if t.rule not in ("maximal_subsolution", "adam", "sgd"):
-        raise ConfigError(f"trainer.rule must be maximal_subsolution, adam or sgd (got {t.rule!r})")
+    if t.rule not in ("maximal_subsolution", "distill", "adam", "sgd"):
+        raise ConfigError(f"trainer.rule must be maximal_subsolution, distill, adam or sgd (got {t.rule!r})")
+    if t.rule == "distill" and m.type != "mlp":
+        raise ConfigError(f"trainer.rule=distill fits an MLP: it needs model=mlp (got model.type={m.type!r})")
     for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts",
-              "polish_n_envs", "polish_n_steps"):
+              "polish_n_envs", "polish_n_steps", "fit_steps", "fit_batch"):
         _int_at_least(f"trainer.{k}", getattr(t, k), 1)
     _int_at_least("trainer.actor_iters", t.actor_iters, 0)
     for k in ("lr", "lr_end"):
         _positive(f"trainer.{k}", getattr(t, k))
-    for k in ("ridge", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity",
+    for k in ("ridge", "w_grad", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity",
               "push_start", "push_end"):
         _nonneg(f"trainer.{k}", getattr(t, k))
     _int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
@@ -303,6 +309,17 @@ def build_rule(cfg: TrainConfig):
     if t.rule == "maximal_subsolution":
         return maximal_subsolution(reg=t.ridge, qp_iters=t.qp_iters, actor_iters=t.actor_iters,
                                    n_positivity=t.n_positivity, max_contacts=t.max_contacts)
+    if t.rule == "distill":
+        from hjb_jax.models.gp import GPModel, disc_base_points
+        from hjb_jax.updates import subsolution_distill
+
+        m = cfg.model
+        aux = GPModel(disc_base_points(cfg.env.domain_radius + m.base_margin, m.spacing), m.lengthscale,
+                      jitter=m.jitter)
+        return subsolution_distill(aux, reg=t.ridge, qp_iters=t.qp_iters, actor_iters=t.actor_iters,
+                                   n_positivity=t.n_positivity, max_contacts=t.max_contacts,
+                                   fit_steps=t.fit_steps, fit_batch=t.fit_batch, lr=t.lr, w_grad=t.w_grad,
+                                   seed=cfg.seed)
     sched = optax.cosine_decay_schedule(t.lr, t.epochs, alpha=t.lr_end / t.lr)
     tx = optax.adam(sched) if t.rule == "adam" else optax.sgd(sched, momentum=0.9)
     E = float(t.epochs)

@@ -22,7 +22,7 @@ from hjb_jax import reference as ref
 from hjb_jax.checkpoint import latest_meta, load_train_state, save_train_state
 from hjb_jax.evaluate import compare, hjb_residual
 from hjb_jax.primitive import Primitive, save_primitive
-from hjb_jax.train import TrainingDiverged, TrainState, stack, train, unstack
+from hjb_jax.train import TrainingDiverged, TrainState, resolve_batch_method, stack, train, unstack
 from hjb_jax.updates import Task
 
 
@@ -219,7 +219,8 @@ def _check_batch(cfgs: list[C.TrainConfig]) -> None:
             raise C.ConfigError(f"run_batch: config {i} has trainer.polish=true, which batched runs lack")
 
 
-def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = None) -> list[dict]:
+def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = None,
+              batch_method: str = "auto") -> list[dict]:
     """Train B elements in one vmapped program; write one primitive per element.
 
     The configs may differ only in the element's size, vertices (same count),
@@ -229,6 +230,8 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
     output directory gets what ``run`` writes; ``metrics.json`` also records
     ``batch_size`` and ``batch_train_seconds`` (the wall time of the whole batch;
     ``train_seconds`` is that divided by B).
+
+    ``batch_method`` (``auto`` | ``vmap`` | ``map``) is that of ``hjb_jax.train.train``.
 
     Returns:
         the B metrics dicts.
@@ -253,7 +256,7 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
     tasks = [Task(e.cost, jnp.float32(c.discount)) for e, c in zip(envs, cfgs)]
     models, hist = train(stack(envs), stack([model] * B), rule, stack(tasks), epochs=t.epochs,
                          n_envs=t.n_envs, n_steps=t.n_steps, seed=cfg0.seed, chunk=t.chunk,
-                         progress=cfg0.progress, batched=True)
+                         progress=cfg0.progress, batched=True, batch_method=batch_method)
     jax.block_until_ready(models)
     batch_seconds = hist["train_seconds"]
     results = []
@@ -266,7 +269,8 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
         log = _History(out / "history.jsonl", 0)
         log.append(t.epochs, {k: v for k, v in h.items() if isinstance(v, np.ndarray)})
         metrics = _finish(cfg, out, m, shape, env_params, h, C.to_dict(cfg), t_start)
-        metrics.update(batch_size=B, batch_train_seconds=batch_seconds)
+        metrics.update(batch_size=B, batch_train_seconds=batch_seconds,
+                       batch_method=resolve_batch_method(batch_method))
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
         results.append(metrics)
     return results

@@ -95,6 +95,15 @@ def unstack(tree, n: int) -> list:
     return [jax.tree.map(lambda a, i=i: a[i] if eqx.is_array(a) else a, tree) for i in range(n)]
 
 
+def resolve_batch_method(method: str) -> str:
+    """``"auto"`` -> ``"map"`` on CPU, ``"vmap"`` on an accelerator; others are checked."""
+    if method not in ("auto", "vmap", "map"):
+        raise ValueError(f"batch_method must be auto, vmap or map (got {method!r})")
+    if method == "auto":
+        return "map" if jax.default_backend() == "cpu" else "vmap"
+    return method
+
+
 def _chunk_size(epochs: int, target: int) -> int:
     """Largest divisor of ``epochs`` not above ``target`` (equal chunks: one compile)."""
     target = max(1, min(target, epochs))
@@ -107,7 +116,7 @@ def _chunk_size(epochs: int, target: int) -> int:
 def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, epochs: int,
           n_envs: int, n_steps: int, seed: int = 0, chunk: int = 50, progress: bool = True,
           state: TrainState | None = None, on_chunk: Callable | None = None, batched: bool = False,
-          on_compiled: Callable | None = None):
+          batch_method: str = "auto", on_compiled: Callable | None = None):
     """Train ``model`` and return ``(model, history)``.
 
     Args:
@@ -127,6 +136,12 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
             batch axis of B elements (see :func:`stack`): one vmapped program trains
             all B with the same epoch keys as B separate runs; diagnostics get shape
             ``(epochs, B)``.
+        batch_method: how a batch runs inside the one compiled program: ``"vmap"``
+            (vectorised: the elements share every kernel launch; the fast choice on a
+            GPU), ``"map"`` (``lax.map``: one element after another, same FLOPs as
+            separate runs but one compile; measured faster than ``vmap`` on a 2-core
+            CPU, where vectorising bigger arrays only adds memory traffic), or
+            ``"auto"``: ``map`` on CPU, ``vmap`` elsewhere.
 
     Returns:
         the trained model and a dict of per-epoch diagnostics (NumPy arrays),
@@ -142,8 +157,12 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     c = _chunk_size(epochs, chunk)
     f = epoch_fn(rule, n_envs, n_steps)
     if batched:
-        fb = jax.vmap(f, in_axes=(0, 0, 0, None))
-        body = lambda s, k: fb(env_params, task, s, k)  # noqa: E731
+        method = resolve_batch_method(batch_method)
+        if method == "vmap":
+            fb = jax.vmap(f, in_axes=(0, 0, 0, None))
+            body = lambda s, k: fb(env_params, task, s, k)  # noqa: E731
+        else:
+            body = lambda s, k: jax.lax.map(lambda a: f(*a, k), (env_params, task, s))  # noqa: E731
     else:
         body = lambda s, k: f(env_params, task, s, k)  # noqa: E731
     # The scan carry holds arrays only (an MLP's activation function is a static leaf).

@@ -210,3 +210,68 @@ def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 50, actor_iters: int 
         return model, state, info
 
     return UpdateRule(init, update)
+
+
+def subsolution_distill(aux: GPModel, reg: float = 1e-3, qp_iters: int = 50, actor_iters: int = 8,
+                        n_positivity: int = 2000, max_contacts: int = 2000, fit_steps: int = 3000,
+                        fit_batch: int = 4096, lr: float = 3e-3, w_grad: float = 1.0,
+                        seed: int = 0) -> UpdateRule:
+    """MLP default rule: the maximal subsolution in a kernel basis, then projected onto the MLP.
+
+    Stage 1 is the GP default rule on the epoch's transitions, with ``aux`` (a GP
+    skeleton: base points, lengthscale) as the basis: the maximal-subsolution QP
+    for V, Levenberg-Marquardt on Eq. (6) for u*. Stage 2 fits the MLP critic to
+    that V *and its gradient* (a Sobolev fit, so that ``jax.grad`` of the MLP's
+    V carries the policy-relevant shape) and the MLP actor to that u*, by Adam
+    on minibatches of the visited states. Both stages see only the transitions;
+    the kernel basis is a solver device that the primitive does not keep: the
+    result is a plain MLP whose evaluation cost does not grow with base points.
+
+    Why not Adam on the HJB loss directly: the maximal-subsolution problem is
+    non-convex in MLP weights, and every first-order variant we measured
+    (annealed push-up + subsolution hinge, full residual, head-QP polish)
+    stalled at V rel. RMSE 0.35-0.67 on the static rectangle (README).
+    """
+    tx = optax.adam(optax.cosine_decay_schedule(lr, fit_steps, alpha=0.03))
+
+    def init(model):
+        if isinstance(model, GPModel):
+            raise TypeError("trainer.rule=distill fits an MLP; a GP model uses maximal_subsolution directly")
+        return ()
+
+    def update(model, state, tr, task, epoch):
+        mu_v, res = critic_qp(aux, tr, task, reg, qp_iters, n_positivity, max_contacts)
+        teacher = aux.with_heads(critic_head=mu_v)
+        mu_u, r_rms = actor_lm(teacher, tr, task, actor_iters)
+        teacher = teacher.with_heads(actor_head=mu_u)
+        X = tr.x
+        Vt, Gt, Ut = teacher.value(X), teacher.grad_value(X), teacher.policy(X)
+        sv = jnp.mean(Vt**2) + 1e-12
+        sg = jnp.mean(jnp.sum(Gt**2, -1)) + 1e-12
+        su = jnp.mean(jnp.sum(Ut**2, -1)) + 1e-12
+        params, static = eqx.partition(model, trainable(model))
+
+        def loss_fn(p, idx):
+            m = eqx.combine(p, static)
+            x = X[idx]
+            lv = jnp.mean((m.value(x) - Vt[idx]) ** 2) / sv
+            lg = jnp.mean(jnp.sum((m.grad_value(x) - Gt[idx]) ** 2, -1)) / sg
+            lu = jnp.mean(jnp.sum((m.policy(x) - Ut[idx]) ** 2, -1)) / su
+            return lv + w_grad * lg + lu, (lv, lg, lu)
+
+        def step(carry, key):
+            p, o = carry
+            idx = jax.random.randint(key, (fit_batch,), 0, X.shape[0])
+            (loss, parts), g = jax.value_and_grad(loss_fn, has_aux=True)(p, idx)
+            upd, o = tx.update(g, o, p)
+            return (optax.apply_updates(p, upd), o), (loss, *parts)
+
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), epoch), fit_steps)
+        (params, _), (loss, lv, lg, lu) = jax.lax.scan(step, (params, tx.init(params)), keys)
+        info = {"loss": loss[-1], "fit_value": lv[-1], "fit_grad": lg[-1], "fit_policy": lu[-1],
+                "teacher_residual": r_rms, "qp_gap": res.gap, "qp_primal": res.primal_residual,
+                "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
+                "qp_iterations": res.iterations}
+        return eqx.combine(params, static), state, info
+
+    return UpdateRule(init, update)

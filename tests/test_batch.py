@@ -17,7 +17,7 @@ def _mlp_cfg(width, velocity=(0.0, 0.0)):
     cfg = C.TrainConfig()
     cfg.model.type = "mlp"
     cfg.model.width = 16
-    cfg.trainer = C.TrainerConfig(name="mlp", rule="adam", epochs=20, n_envs=32, n_steps=8, chunk=10, lr=3e-3,
+    cfg.trainer = C.TrainerConfig(name="mlp_adam", rule="adam", epochs=20, n_envs=32, n_steps=8, chunk=10, lr=3e-3,
                                   w_residual=0.0, w_actor_residual=1.0, w_subsolution=10.0, w_positivity=10.0,
                                   push_start=1.0, push_end=0.01)
     cfg.element.width = width
@@ -27,10 +27,12 @@ def _mlp_cfg(width, velocity=(0.0, 0.0)):
     return cfg
 
 
-def test_batch_equals_separate_runs(tmp_path):
+@pytest.mark.parametrize("method", ["vmap", "map"])
+def test_batch_equals_separate_runs(tmp_path, method):
     cfgs = [_mlp_cfg(4.0), _mlp_cfg(2.5, (0.4, 0.0)), _mlp_cfg(3.0, (0.0, -0.8))]
     outs = [tmp_path / f"b{i}" for i in range(3)]
-    ms = run_batch(cfgs, outs)
+    ms = run_batch(cfgs, outs, batch_method=method)
+    assert ms[0]["batch_method"] == method
     assert [m["batch_size"] for m in ms] == [3, 3, 3]
     for i in (0, 2):
         run(copy.deepcopy(cfgs[i]), tmp_path / f"s{i}")

@@ -190,3 +190,22 @@ def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):
         assert r.returncode != 0, over
         assert needle in r.stderr, (over, r.stderr[-2000:])
         assert "Traceback" not in r.stderr, (over, r.stderr[-2000:])
+
+
+def test_small_mlp_run_gets_the_drift(small_cfg, tmp_path):
+    """MLP default trainer (maximal subsolution in a GP basis, then the Sobolev/Adam fit),
+    the car at 0.8, lambda = 0, half the data and 600 fit steps. Measured 0.068 / 0.990;
+    bar 0.15 / 0.92 (issue 3's MLP bar). V must be lower ahead than behind."""
+    from hjb_jax.pipeline import run
+
+    cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0, "model.type": "mlp",
+                       "trainer.rule": "distill", "trainer.name": "mlp", "trainer.fit_steps": 600,
+                       "trainer.lr": 3e-3})
+    m = run(cfg, tmp_path)
+    assert m["reference"] == "exact_moving"
+    assert m["value_rel_rmse"] <= 0.15, m
+    assert m["policy_cosine"] >= 0.92, m
+    prim = load_primitive(tmp_path)
+    assert type(prim.model).__name__ == "MLPModel"
+    ahead, behind = np.asarray(prim.value(jnp.array([[3.5, 0.0], [-3.5, 0.0]])))
+    assert ahead < behind

@@ -92,7 +92,8 @@ def test_multirun_writes_one_primitive_per_job(tmp_path):
     from pathlib import Path
 
     cmd = [sys.executable, "-m", "hjb_jax.cli.train", "--multirun", "element.velocity=[0,0],[0.4,0]",
-           "model=mlp", "trainer.epochs=2", "trainer.n_envs=16", "trainer.n_steps=8", "trainer.chunk=1",
+           "model=mlp", "trainer=mlp_adam", "trainer.epochs=2", "trainer.n_envs=16", "trainer.n_steps=8",
+           "trainer.chunk=1",
            "progress=false", "figures=false", f"hydra.sweep.dir={tmp_path}"]
     r = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
                        timeout=600)

@@ -23,7 +23,8 @@ from hjb_jax.train import TrainingDiverged, TrainState
 
 ROOT = Path(__file__).resolve().parents[1]
 # A small multi-epoch MLP run (Adam): 200 epochs, a checkpoint every 10.
-ARGS = ["model=mlp", "trainer.epochs=200", "trainer.n_envs=32", "trainer.n_steps=8", "trainer.chunk=10",
+ARGS = ["model=mlp", "trainer=mlp_adam", "trainer.epochs=200", "trainer.n_envs=32", "trainer.n_steps=8",
+        "trainer.chunk=10",
         "checkpoint_every=10", "progress=false", "figures=false", "reference=none"]
 
 

@@ -1,19 +1,16 @@
-# MLP: Adam on the contact and branch-selection terms (subsolution hinge and an
-# annealed push toward larger V) for the critic, and on the Eq. (6) residual with
-# the critic held fixed for the actor. Measured on the static 4x2 rectangle:
-# V rel. RMSE 0.42, cosine 0.90 in 46 s: below the bar (0.08 / 0.95); see README.
+# MLP default: the maximal subsolution, solved exactly in a GP basis (model.spacing,
+# model.lengthscale, ...) on one batch of 40,000 exploration transitions, then
+# projected onto the MLP by Adam: V and grad V (Sobolev fit) and u*
+# (hjb_jax.updates.subsolution_distill). The primitive is a plain MLP.
+# Measured (static 4x2 rectangle, discount 0.1): V rel. RMSE 0.039, cosine 0.992;
+# the car at 0.8, discount 0: 0.051 / 0.995. First-order Adam on the HJB loss
+# alone (trainer=mlp_adam) reached 0.42 / 0.90.
 name: mlp
-rule: adam
-epochs: 1000
-n_envs: 256
-n_steps: 16
-chunk: 100
+rule: distill
+epochs: 1
+n_envs: 800
+n_steps: 50
+fit_steps: 2000
+fit_batch: 4096
 lr: 3e-3
-lr_end: 1e-4
-w_residual: 0.0
-w_actor_residual: 1.0
-w_contact: 10.0
-w_subsolution: 10.0
-w_positivity: 10.0
-push_start: 1.0
-push_end: 0.01
+w_grad: 1.0
