@@ -99,10 +99,17 @@ class Transition(NamedTuple):
     truncated: Bool[Array, ""]
 
 
+# Random draws are made in float32 whatever the x64 mode (``_F32``), then promoted by
+# the arithmetic with the parameters: a run whose pytrees were cast to float64 sees
+# the same samples as the float32 run (jax.random's float64 stream is a different
+# one), so float32-vs-float64 comparisons measure rounding, not sampling.
+_F32 = jnp.float32
+
+
 def _disc(key, radius, n):
     k1, k2 = jax.random.split(key)
-    r = radius * jnp.sqrt(jax.random.uniform(k1, (n,)))
-    th = jax.random.uniform(k2, (n,), maxval=2 * jnp.pi)
+    r = radius * jnp.sqrt(jax.random.uniform(k1, (n,), _F32))
+    th = jax.random.uniform(k2, (n,), _F32, maxval=2 * jnp.pi)
     return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
@@ -115,7 +122,7 @@ def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Flo
     k1, k2 = jax.random.split(key)
     cand = _disc(k1, params.domain_radius, n_tries)
     d = params.shape.sdf(cand)
-    near = jax.random.uniform(k2) < params.near_fraction
+    near = jax.random.uniform(k2, (), _F32) < params.near_fraction
     ok = (d > 0.0) & (~near | (d < params.near_band))
     ok_any = (d > 0.0)
     idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(ok_any))
@@ -177,8 +184,8 @@ def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
 def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
     """Inputs uniform in the disc ``|u| <= radius`` (the default exploration policy)."""
     k1, k2 = jax.random.split(key)
-    r = radius * jnp.sqrt(jax.random.uniform(k1, shape))
-    th = jax.random.uniform(k2, shape, maxval=2 * jnp.pi)
+    r = radius * jnp.sqrt(jax.random.uniform(k1, shape, _F32))
+    th = jax.random.uniform(k2, shape, _F32, maxval=2 * jnp.pi)
     return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
@@ -206,8 +213,8 @@ def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: 
         k1, k2, k3 = jax.random.split(k, 3)
         u = uniform_ball(k1, params.u_bound, (n_envs,))
         if policy is not None:
-            u_pol = policy(states.x) + noise * jax.random.normal(k2, (n_envs, 2))
-            coin = jax.random.uniform(k3, (n_envs, 1)) < uniform_fraction
+            u_pol = policy(states.x) + noise * jax.random.normal(k2, (n_envs, 2), _F32)
+            coin = jax.random.uniform(k3, (n_envs, 1), _F32) < uniform_fraction
             u = jnp.where(coin, u, u_pol)
         return jax.vmap(step_auto_reset, (None, 0, 0))(params, states, u)
 
