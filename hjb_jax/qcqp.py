@@ -535,6 +535,10 @@ def solve(
         G: (M, m) constraint rows (Eq. (11), one per obstacle).
         h: (M,) right-hand sides.
         u_max: () ball radius (negative is treated as 0).
+
+    Non-finite input never gives NaN: see the comment in the body (invalid
+    rows and a non-finite ``u_max`` make ``feasible`` False, a NaN ``u_ref``
+    makes ``converged`` False).
         method: "auto" (exact enumeration if m == 2, barrier otherwise),
             "exact" (m == 2 only) or "barrier".
         feas_tol: relative feasibility tolerance; rows may be violated by
@@ -566,7 +570,20 @@ def solve(
     if method == "exact" and m != 2:
         raise ValueError("method='exact' needs m == 2")
 
-    R = jnp.maximum(jnp.asarray(u_max, dt), 0.0)
+    # Non-finite input (issue 8): the result is never NaN, and the flags say so.
+    # A row with a non-finite entry of G or a NaN h cannot be checked: it is left
+    # out of the choice of u (as a satisfied zero row) and makes ``feasible``
+    # False. A NaN entry of u_ref is read as 0 and makes ``converged`` False; an
+    # infinite one is clipped to the dtype's largest finite value (the limit of
+    # a far target). A non-finite u_max gives u = 0 and ``feasible`` False.
+    bad_row = ~jnp.all(jnp.isfinite(G), axis=1) | jnp.isnan(h)
+    G = jnp.where(bad_row[:, None], 0.0, G)
+    h = jnp.where(bad_row, 1.0, h)
+    ref_ok = ~jnp.any(jnp.isnan(r))
+    r = jnp.where(jnp.isnan(r), 0.0, jnp.clip(r, -fi.max, fi.max))
+    u_max = jnp.asarray(u_max, dt)
+    bound_ok = jnp.isfinite(u_max)
+    R = jnp.where(bound_ok, jnp.maximum(u_max, 0.0), 0.0)
     big = R > zero_row_tol
     Rs = jnp.where(big, R, 1.0)
     a, b, zero = _normalise_rows(G, h, zero_row_tol)
@@ -591,7 +608,9 @@ def solve(
     else:
         raise ValueError(f"unknown method {method!r}")
     u = jnp.where(big, Rs * x, 0.0)
-    return _report(u, a, b, h, zero, 4 * tol * R, converged, steps)
+    sol = _report(u, a, b, h, zero, 4 * tol * R, converged, steps)
+    return sol._replace(feasible=sol.feasible & ~jnp.any(bad_row) & bound_ok,
+                        converged=sol.converged & ref_ok)
 
 
 # ----------------------------------------------------------------------------
