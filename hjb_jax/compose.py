@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
@@ -282,7 +283,8 @@ class ComposeInfo(NamedTuple):
         G: (J, 2) world-frame rows of Eq. (11) (zero rows for inactive obstacles).
         rhs: (J,) right-hand sides (1 for inactive obstacles: ``0 u <= 1``).
         u_goal: (2,) ``u_g``, the goal primitive's world-frame input.
-        feasible: () bool, from :func:`hjb_jax.qcqp.solve`.
+        feasible: () bool, from :func:`hjb_jax.qcqp.solve`; also False when an input
+            position was NaN/inf or a model gave NaN/inf inside its trusted disc.
         violation: () largest normalised row violation of the returned ``u``.
     """
 
@@ -340,6 +342,12 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         raise ValueError(f"pullback must be in (0, 1] (got {pullback})")
     if sign not in (1, -1):
         raise ValueError(f"sign must be +1 or -1 (got {sign})")
+    if not (math.isfinite(v_floor) and v_floor > 0.0):  # V <= 0 with p < 1 would give NaN rows
+        raise ValueError(f"v_floor must be > 0 (got {v_floor})")
+    for e in elements:  # a NaN weight would silently drop the element's row at every step
+        leaves = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(e.primitive, eqx.is_inexact_array))]
+        if not all(np.all(np.isfinite(x)) for x in leaves):
+            raise ValueError(f"element '{e.name or e.role}': primitive has NaN or inf weights")
     cs = np.broadcast_to(np.asarray(c, dtype=float), (len(obstacles),)) if np.ndim(c) == 0 else \
         np.asarray(c, dtype=float)
     if cs.shape != (len(obstacles),):
@@ -406,6 +414,7 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
     agent_pos = jnp.asarray(agent_pos, jnp.float32)
     pos = jnp.asarray(element_positions, jnp.float32).reshape(composer.n_obstacles, 2)
     J = composer.n_obstacles
+    lost = jnp.zeros((), bool)  # some model output was non-finite inside its trusted disc
     V_all = jnp.zeros(J, jnp.float32)
     h_all = jnp.zeros(J, jnp.float32)
     act_all = jnp.zeros(J, bool)
@@ -420,7 +429,9 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
                               composer.sign)
         a = jnp.einsum("nij,nj->ni", rot(grp.heading), a_loc)
         ok = jnp.all(jnp.isfinite(a), -1) & jnp.isfinite(b)
-        active = (jnp.linalg.norm(x, axis=-1) <= prim.domain_radius - composer.domain_margin) & ok
+        in_domain = jnp.linalg.norm(x, axis=-1) <= prim.domain_radius - composer.domain_margin
+        active = in_domain & ok
+        lost = lost | jnp.any(in_domain & ~ok)
         V_all = V_all.at[idx].set(jnp.where(active, V, 0.0))
         h_all = h_all.at[idx].set(jnp.where(active, h, 0.0))
         act_all = act_all.at[idx].set(active)
@@ -432,6 +443,11 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
     u_goal = rot(composer.goal_heading) @ _value_policy(composer.goal, xg[None])[1][0]
     u_goal = jnp.where(jnp.all(jnp.isfinite(u_goal)), u_goal, 0.0)
     sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
+    # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,
+    # obstacle or goal position, or a model output that is non-finite inside its trusted
+    # disc, leaves rows out of the QP (and a non-finite u_g is read as 0): ``feasible`` is
+    # then False. With a NaN agent position every row is out and u = 0.
+    inputs_ok = jnp.all(jnp.isfinite(agent_pos)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
     info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
-                       feasible=sol.feasible, violation=sol.violation)
+                       feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation)
     return sol.u, info

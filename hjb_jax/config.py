@@ -160,8 +160,29 @@ def _int_at_least(name, v, lo):
         raise ConfigError(f"{name} must be an integer >= {lo} (got {v!r})")
 
 
+def _nonfinite_anywhere(cfg, prefix: str = "") -> None:
+    """Issue 8: NaN or inf anywhere in a config is an error, even in a field the chosen
+    kind does not read (e.g. ``element.width`` of a circle): it is almost surely a typo
+    or a broken sweep. Walks nested dataclasses and lists of numbers."""
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        name = f"{prefix}{f.name}"
+        if is_dataclass(v):
+            _nonfinite_anywhere(v, f"{name}.")
+            continue
+        if v is None or isinstance(v, str):
+            continue
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            continue  # strings, ragged lists: the field's own check reports them
+        if not np.all(np.isfinite(a)):
+            raise ConfigError(f"{name} must be finite (got {v})")
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Range checks with one clear line per failure; warnings for odd but legal input."""
+    _nonfinite_anywhere(cfg)
     e = cfg.element
     if e.kind not in ("rectangle", "circle", "polygon", "random_polygon"):
         raise ConfigError(f"element.kind must be rectangle, circle, polygon or random_polygon "
@@ -174,7 +195,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if e.kind == "random_polygon":
         _int_at_least("element.n_vertices", e.n_vertices, 3)
         _positive("element.radius", e.radius)
-    vel = np.asarray(e.velocity, dtype=float) if e.velocity is not None else None
+    if e.kind == "polygon":  # < 3 vertices, shape (K, 2), zero area, self-intersection
+        build_shape(e)
+    try:
+        vel = np.asarray(e.velocity, dtype=float) if e.velocity is not None else None
+    except (TypeError, ValueError):
+        vel = None
     if vel is None or vel.shape != (2,):
         raise ConfigError(f"element.velocity must be [vx, vy] (got {e.velocity!r})")
     for i, v in enumerate(vel):

@@ -151,6 +151,32 @@ class PrimitiveLoadError(ValueError):
     """A primitive directory is missing, truncated, corrupted or of another version."""
 
 
+def _check_meta(path, meta: dict, arrays) -> None:
+    """Ranges of a loaded primitive (issue 8): a hand-edited or corrupted file fails here,
+    naming the field, rather than giving NaN controls later."""
+    def num(name, v, lo, strict):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise PrimitiveLoadError(f"{path}: {name} must be a number (got {v!r})") from None
+        if not np.isfinite(f) or f < lo or (strict and f == lo):
+            raise PrimitiveLoadError(f"{path}: {name} must be {'>' if strict else '>='} {lo:g} (got {v!r})")
+
+    num("u_max", meta["u_max"], 0.0, True)
+    num("domain_radius", meta["domain_radius"], 0.0, True)
+    num("discount", meta["discount"], 0.0, False)
+    num("cost.q", meta["cost"]["q"], 0.0, False)
+    for name, v in (("velocity", meta["velocity"]), ("cost.R", meta["cost"]["R"]), ("cost.u_c", meta["cost"]["u_c"])):
+        try:
+            ok = bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise PrimitiveLoadError(f"{path}: {name} must be finite numbers (got {v!r})")
+    if not all(bool(jnp.all(jnp.isfinite(a))) for a in arrays):
+        raise PrimitiveLoadError(f"{path}: the model checkpoint holds NaN or inf weights")
+
+
 def load_primitive(directory) -> Primitive:
     """Read a primitive written by ``save_primitive`` (or ``hjb-train``)."""
     import orbax.checkpoint as ocp
@@ -179,6 +205,7 @@ def load_primitive(directory) -> Primitive:
         model = eqx.combine(jax.tree.unflatten(treedef, new), skel)
         shape = geometry.shape_from_dict(meta["shape"])
         c = meta["cost"]
+        _check_meta(meta_path, meta, new)
         return Primitive(model=model, shape=shape, velocity=jnp.asarray(meta["velocity"], jnp.float32),
                          cost=Cost(c["q"], c["R"], c["u_c"]), discount=jnp.float32(meta["discount"]),
                          domain_radius=jnp.float32(meta["domain_radius"]),

@@ -202,7 +202,11 @@ def test_never_nan_and_flags_bad_input(prob, method):
             a = G32[nz] / scale[nz, None]
             n = np.linalg.norm(a, axis=1)
             res = (a @ s.u - h32[nz] / scale[nz]) / n
-        assert np.all(res[np.isfinite(res)] <= 1e-4 * (1 + R)), res
+        # the documented tolerance (feas_tol u_max, barrier: feas_tol (u_max + min(|u_ref|, 1e3 u_max))),
+        # doubled for re-evaluation in float64 of the float32 rows
+        rn = np.linalg.norm(np.where(np.isnan(r), 0.0, np.clip(r, -3e38, 3e38)))
+        scale_r = R if method == "exact" else R + min(rn, 1e3 * R)
+        assert np.all(res[np.isfinite(res)] <= 2 * 64 * np.finfo(np.float32).eps * scale_r + 1e-30), res
 
 
 @settings(max_examples=40, **SETTINGS)
