@@ -24,6 +24,11 @@ def run_cli(fn):
     from hjb_jax.primitive import PrimitiveLoadError
 
     quiet_logs()
+    # Warnings (odd but legal input, e.g. element speed >= u_max) as one line each,
+    # "warning: ...", like the error lines, instead of Python's file:line + source pair.
+    import warnings
+
+    warnings.formatwarning = lambda message, category, *args, **kwargs: f"warning: {message}\n"
     try:
         return fn()
     except (ConfigError, PrimitiveLoadError) as e:
