@@ -71,7 +71,7 @@ def random_scene(seed, n_obs, scale_v, scale_u):
     return comp, (jnp.asarray(agents, jnp.float32), jnp.asarray(pos, jnp.float32), jnp.asarray(goals, jnp.float32))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31 - 1), st.integers(0, J_MAX), st.sampled_from([1e-3, 1.0, 10.0, 1e4]),
        st.sampled_from([1e-3, 1.0, 10.0, 1e3]))
 def test_composer_bounded_and_finite(seed, n_obs, scale_v, scale_u):

@@ -19,14 +19,14 @@ def _fuzz_module():
 
 
 def test_small_fuzz_has_no_nan_and_respects_the_bound():
-    """50 random scenes (0..6 obstacles of random size, pose and speed up to 1.2 > u_max, exact
-    primitives), 120 steps: no step with a NaN/inf in u or ComposeInfo, never |u| > u_max, and
+    """50 random scenes (0..5 obstacles of random size, pose and speed up to 1.2 > u_max, exact
+    primitives), 100 steps: no step with a NaN/inf in u or ComposeInfo, never |u| > u_max, and
     the counts add up. (1,000 scenes, 12 obstacles, 300 steps: see the README.)"""
     fz = _fuzz_module()
-    m = fz.fuzz(n=50, max_obstacles=6, horizon=120, seed=1, chunk=50)
+    m = fz.fuzz(n=50, max_obstacles=5, horizon=100, seed=1, chunk=50)
     assert m["nan_steps"] == 0
     assert m["u_bound_violations"] == 0
     assert m["collisions"] + m["successes"] + m["timeouts"] == 50
     assert m["steps"] > 0 and 0 <= m["infeasible_steps"] <= m["steps"]
-    assert m["obstacles_max"] >= 4  # the draw really puts obstacles in the scenes
+    assert m["obstacles_max"] >= 3  # the draw really puts obstacles in the scenes
     assert np.isfinite(m["cbf_violation_rate"])

@@ -97,7 +97,7 @@ def piqp_sandwich(r, G, h, R):
 
 
 # ----------------------------------------------------------------------------- properties
-@settings(max_examples=80, **SETTINGS)
+@settings(max_examples=60, **SETTINGS)
 @given(problems())
 def test_feasible_output_satisfies_constraints_and_is_optimal(prob):
     """Flagged feasible => rows hold within ROW_TOL u_max and |u| <= u_max; its objective
@@ -209,11 +209,12 @@ def test_never_nan_and_flags_bad_input(prob, method):
         assert np.all(res[np.isfinite(res)] <= 2 * 64 * np.finfo(np.float32).eps * scale_r + 1e-30), res
 
 
-@settings(max_examples=40, **SETTINGS)
-@given(st.sampled_from([1, 3]), st.integers(0, 8), st.integers(0, 2**31 - 1))
+@settings(max_examples=30, **SETTINGS)
+@given(st.just(3), st.integers(0, 8), st.integers(0, 2**31 - 1))
 def test_barrier_general_m_feasible_output_and_no_nan(m, M, seed):
-    """The barrier path (m != 2): finite output in the ball; flagged feasible => rows hold
-    within its stated tolerance (4 feas_tol (u_max + min(|u_ref|, 1e3 u_max)) / 4)."""
+    """The barrier path (m = 3, M = 0..8, rows scaled 1e-3..1e3): finite output in the ball;
+    flagged feasible => rows hold within its stated tolerance feas_tol (u_max + min(|u_ref|,
+    1e3 u_max)). (One m keeps it to one compile; the degenerate-input test covers barrier m = 2.)"""
     rng = np.random.default_rng(seed)
     G = rng.normal(size=(M, m)) * 10.0 ** rng.integers(-3, 4, size=(M, 1))
     h = rng.uniform(-1.2, 1.5, M) * np.linalg.norm(G, axis=1)

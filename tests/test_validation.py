@@ -157,23 +157,24 @@ def test_compose_step_flags_non_finite_states(scene):
     goal, car, specs = scene
     comp = Cm.make_composer(specs)
     step = jax.jit(Cm.compose_step)
-    ok_u, ok_info = step(comp, jnp.asarray([0.0, -2.0]), jnp.zeros((1, 2)))
+    g0 = [0.0, 5.0]
+    ok_u, ok_info = step(comp, jnp.asarray([0.0, -2.0]), jnp.zeros((1, 2)), jnp.asarray(g0))
     assert bool(ok_info.feasible)
-    cases = [([NAN, 0.0], [[0.0, 0.0]], None), ([0.0, -2.0], [[NAN, 0.0]], None),
-             ([INF, 0.0], [[0.0, 0.0]], None), ([0.0, -2.0], [[0.0, -INF]], None),
+    cases = [([NAN, 0.0], [[0.0, 0.0]], g0), ([0.0, -2.0], [[NAN, 0.0]], g0),
+             ([INF, 0.0], [[0.0, 0.0]], g0), ([0.0, -2.0], [[0.0, -INF]], g0),
              ([0.0, -2.0], [[0.0, 0.0]], [NAN, 5.0])]
     for agent, obs, g in cases:
-        u, info = step(comp, jnp.asarray(agent), jnp.asarray(obs), None if g is None else jnp.asarray(g))
+        u, info = step(comp, jnp.asarray(agent), jnp.asarray(obs), jnp.asarray(g))
         assert np.all(np.isfinite(np.asarray(u))) and float(jnp.linalg.norm(u)) <= 1.0 + 1e-5, (agent, obs, g)
         for leaf in jax.tree.leaves(info):
             assert np.all(np.isfinite(np.asarray(leaf, float))), (agent, obs, g)
         assert not bool(info.feasible), (agent, obs, g)
-    u, _ = step(comp, jnp.asarray([NAN, 0.0]), jnp.zeros((1, 2)))
+    u, _ = step(comp, jnp.asarray([NAN, 0.0]), jnp.zeros((1, 2)), jnp.asarray(g0))
     np.testing.assert_array_equal(np.asarray(u), 0.0)
     # a model output that is NaN inside the trusted disc: the row is out, and flagged
     nan_car = eqx.tree_at(lambda t: t.model, car, NanInside())
     comp = Cm.make_composer([specs[0], Cm.ElementSpec(nan_car)])
-    u, info = step(comp, jnp.asarray([0.5, 0.0]), jnp.zeros((1, 2)))
+    u, info = step(comp, jnp.asarray([0.5, 0.0]), jnp.zeros((1, 2)), jnp.asarray(g0))
     assert np.all(np.isfinite(np.asarray(u))) and not bool(info.feasible) and not bool(info.active[0])
 
 
