@@ -197,7 +197,8 @@ def fuzz(n: int = 1000, max_obstacles: int = 12, horizon: int = 300, seed: int =
     sc = draw_scenes(n, J, seed, fixed)
     chunk = min(chunk, n)
     tot: dict[str, float] = {k: 0 for k in ("steps", "nan_steps", "u_bound_violations", "cbf_violations",
-                                            "cbf_pairs", "infeasible_steps", "collisions", "successes",
+                                            "cbf_pairs", "cbf_violations_feasible", "infeasible_steps",
+                                            "collisions", "successes",
                                             "timeouts", "collisions_all_feasible")}
     t0 = time.perf_counter()
     compile_s = None
@@ -221,6 +222,7 @@ def fuzz(n: int = 1000, max_obstacles: int = 12, horizon: int = 300, seed: int =
         tot["nan_steps"] += int((~finite & alive).sum())
         tot["u_bound_violations"] += int(((unorm > U_MAX * (1 + U_TOL)) & alive).sum())
         tot["cbf_violations"] += int(viol.sum())
+        tot["cbf_violations_feasible"] += int((viol & feas[:, :-1]).sum())  # the QP at step k was feasible
         tot["cbf_pairs"] += int(alive[:, 1:].sum())
         tot["infeasible_steps"] += int((~feas & alive).sum())
         tot["collisions"] += int((status == 2).sum())
@@ -246,6 +248,7 @@ def table(m: dict) -> str:
             ("steps taken", m["steps"]), ("NaN/inf steps (must be 0)", m["nan_steps"]),
             ("|u| > u_max steps", m["u_bound_violations"]),
             ("CBF violations (steps, rate)", f"{m['cbf_violations']} ({m['cbf_violation_rate']:.2%})"),
+            ("  of which at a feasible step", m["cbf_violations_feasible"]),
             ("infeasible QP steps (rate)", f"{m['infeasible_steps']} ({m['infeasible_rate']:.2%})"),
             ("collisions (episodes)", m["collisions"]),
             ("  of which every step feasible", m["collisions_all_feasible"]),

@@ -195,6 +195,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if e.kind == "random_polygon":
         _int_at_least("element.n_vertices", e.n_vertices, 3)
         _positive("element.radius", e.radius)
+    if e.role not in ("goal", "obstacle", "element"):
+        raise ConfigError(f"element.role must be goal, obstacle or element (got {e.role!r})")
     if e.kind == "polygon":  # < 3 vertices, shape (K, 2), zero area, self-intersection
         build_shape(e)
     try:

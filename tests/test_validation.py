@@ -55,6 +55,7 @@ CASES = [  # (overrides, text the one-line message must contain)
     (dict(element__kind="polygon", element__vertices=None), "element.vertices is required"),
     (dict(element__kind="polygon", element__vertices=[[0, 0], [1, 0], [0, NAN]]), "element.vertices must be finite"),
     (dict(element__kind="hexagon"), "element.kind must be"),
+    (dict(element__role="wall"), "element.role must be goal, obstacle or element"),
     (dict(u_max=0.0), "u_max must be > 0"),
     (dict(u_max=-1.0), "u_max must be > 0"),
     (dict(cost__q=-0.1), "cost.q must be >= 0"),
