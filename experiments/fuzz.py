@@ -23,6 +23,17 @@ Counts (JSON to ``--out`` and a printed table): steps with any NaN/inf in ``u`` 
 in the composer's ``ComposeInfo`` (must be 0), steps with ``|u| > u_max``, CBF
 violations (the discrete condition of :func:`hjb_jax.scenarios.cbf_violations`),
 infeasible QP steps, and episode outcomes (collision / success / timeout).
+Exit status 1 if any step had a NaN/inf or |u| > u_max.
+
+Measured (2-core CPU, shared; ``--n 1000``, defaults, seed 0), about 25 s each:
+
+    primitives       NaN  |u|>u_max  CBF viol. (at feasible)  infeasible     collisions (all feasible)
+    exact            0    0          1438 (0)    1.20%        2163 (1.78%)   12 (0)
+    trained GP [1]   0    0          4124 (3309) 2.27%        1100 (0.60%)   12 (0)
+
+[1] hjb-train element=goal / element=car at the default budget (V rel. RMSE 0.055 and
+0.052). With exact primitives the CBF condition held at every step whose QP was
+feasible, and every collision followed an infeasible step.
 """
 
 from __future__ import annotations

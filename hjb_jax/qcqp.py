@@ -535,10 +535,6 @@ def solve(
         G: (M, m) constraint rows (Eq. (11), one per obstacle).
         h: (M,) right-hand sides.
         u_max: () ball radius (negative is treated as 0).
-
-    Non-finite input never gives NaN: see the comment in the body (invalid
-    rows and a non-finite ``u_max`` make ``feasible`` False, a NaN ``u_ref``
-    makes ``converged`` False).
         method: "auto" (exact enumeration if m == 2, barrier otherwise),
             "exact" (m == 2 only) or "barrier".
         feas_tol: relative feasibility tolerance; rows may be violated by
@@ -553,6 +549,11 @@ def solve(
     Returns:
         QPSolution with ``u`` of shape (m,); see the module docstring for the
         meaning of ``feasible``, ``violation`` and the infeasible case.
+
+    Non-finite input never gives NaN (see the comment in the body): a row with
+    a NaN/inf in ``G`` or a NaN in ``h`` is left out and makes ``feasible``
+    False, as does a non-finite ``u_max`` (then ``u = 0``); a NaN in ``u_ref``
+    is read as 0 and makes ``converged`` False.
     """
     dt = _float_dtype(u_ref, G, h, u_max)
     r = jnp.asarray(u_ref, dt)
