@@ -20,6 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hjb_jax import config as C
 from hjb_jax import reference as ref
@@ -47,6 +48,7 @@ def _run(cfg, env, model, rule, task, grid):
     return np.asarray(m.value(g), np.float64), np.asarray(m.policy(g), np.float64), m.mu_v.dtype, hist
 
 
+@pytest.mark.slow  # 20-35 s on the shared 2-core CPU (two trainer compiles): run with -m slow
 def test_float32_and_float64_training_agree():
     cfg, shape, env, model, rule, task = _setup()
     grid = np.asarray(ref.evaluation_grid(shape, cfg.env.eval_radius, spacing=0.25))
