@@ -179,6 +179,21 @@ def test_compose_step_flags_non_finite_states(scene):
     assert np.all(np.isfinite(np.asarray(u))) and not bool(info.feasible) and not bool(info.active[0])
 
 
+def test_oracle_flags_non_finite_states():
+    """The oracle baseline: a NaN agent made every row inactive and the step was reported
+    feasible (u = 0); now it is flagged."""
+    from hjb_jax.baselines.oracle import make_oracle, oracle_step
+    from hjb_jax.scenarios import StreetCrossing, street_scene
+
+    scene = street_scene(StreetCrossing(cars_per_lane=1, car_gap=20.0))
+    orc = make_oracle(scene)
+    cars, step = scene.base_positions, jax.jit(oracle_step)
+    u, info = step(orc, jnp.asarray([NAN, 0.0]), cars)
+    assert np.all(np.isfinite(np.asarray(u))) and not bool(info.feasible)
+    u, info = step(orc, jnp.asarray([0.0, 0.0]), cars)
+    assert bool(info.feasible)
+
+
 def test_qcqp_flags_non_finite_rows():
     """qcqp.solve: a NaN/inf normal or a NaN offset is left out and flagged; a NaN target
     gives converged False; u_max = inf gives u = 0, feasible False. Before the fix these

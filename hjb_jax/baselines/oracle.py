@@ -81,6 +81,9 @@ def oracle_step(oracle: Oracle, agent_pos, element_positions):
     dist = jnp.linalg.norm(to_goal)
     u_nom = oracle.u_max * to_goal / jnp.maximum(dist, 1e-9)
     sol = qcqp.solve(u_nom, G, rhs, oracle.u_max)
+    # As in compose_step (issue 8): a NaN/inf position makes every row inactive (the
+    # distance test fails), so flag the step instead of reporting it feasible.
+    inputs_ok = jnp.all(jnp.isfinite(agent_pos)) & jnp.all(jnp.isfinite(pos))
     info = ComposeInfo(V=d, h=jnp.where(active, h, 0.0), active=active, G=G, rhs=rhs,
-                       u_goal=u_nom, feasible=sol.feasible, violation=sol.violation)
+                       u_goal=u_nom, feasible=sol.feasible & inputs_ok, violation=sol.violation)
     return sol.u, info
