@@ -143,9 +143,10 @@ def test_provably_infeasible_is_flagged_with_the_least_violation(prob, gap, phi,
     assert not s.feasible
     assert np.all(np.isfinite(s.u)) and np.linalg.norm(s.u) <= R * (1 + 1e-6)
     assert s.violation >= bound * (1 - 1e-4) - 1e-6 * R, (s.violation, bound)
-    # least-violating: no worse than the PIQP phase-1 optimum (+ tolerance)
+    # least-violating: no worse than the PIQP phase-1 optimum (+ tolerance: the polygon's
+    # 1e-3-ish slack, and float32 rounding of violations that reach 1e4 u_max)
     ref = solve_piqp(r, G2, h2, R, n_poly=N_POLY)
-    assert s.violation <= ref.violation + ROW_TOL * R + 1e-3 * R, (s.violation, ref.violation)
+    assert s.violation <= ref.violation * (1 + 1e-5) + ROW_TOL * R + 1e-3 * R, (s.violation, ref.violation)
 
 
 # Degenerate entries: zero rows with any sign of h, huge and tiny rows, exact
