@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo lint bench reproduce clean
+.PHONY: install test test-slow demo lint bench bench-quick bench-batch reproduce fuzz clean
 
 install: $(STAMP)
 
@@ -27,7 +27,19 @@ lint: install
 	$(BIN)/ruff check hjb_jax tests experiments
 
 bench: install
-	$(BIN)/python experiments/bench.py
+	$(BIN)/python experiments/bench.py --readme
+
+bench-quick: install
+	$(BIN)/python experiments/bench.py --quick
+
+bench-batch: install
+	$(BIN)/python experiments/bench_batch.py --model gp --B 8
+
+reproduce: install
+	$(BIN)/python experiments/reproduce.py
+
+fuzz: install
+	$(BIN)/python experiments/fuzz.py --n 1000
 
 clean:
 	rm -rf $(VENV) outputs multirun demo_out
