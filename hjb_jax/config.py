@@ -70,8 +70,38 @@ class ModelConfig:
 
 
 @dataclass
+class PPOConfig:
+    """brax PPO (``trainer.rule = ppo``, ``hjb_jax.baselines.ppo``) and SB3 PPO (``sb3_ppo``).
+
+    ``discounting = None`` picks ``exp(-discount * env.dt)`` for ``discount > 0``
+    and 0.99 for ``discount = 0``. ``exit_penalty = None`` picks the default of
+    ``hjb_jax.baselines.brax_env.default_exit_penalty``. ``num_timesteps`` rounds
+    up to whole brax epochs. Field names follow brax's ``ppo.train`` arguments.
+    """
+
+    num_timesteps: int = 1_000_000
+    num_envs: int = 256
+    batch_size: int = 256
+    num_minibatches: int = 8
+    unroll_length: int = 10
+    num_updates_per_batch: int = 4
+    learning_rate: float = 1e-3
+    entropy_cost: float = 1e-3
+    discounting: Optional[float] = None
+    gae_lambda: float = 0.95
+    clipping_epsilon: float = 0.2
+    reward_scaling: float = 1.0
+    normalize_observations: bool = True
+    policy_hidden: list = field(default_factory=lambda: [64, 64])
+    value_hidden: list = field(default_factory=lambda: [64, 64])
+    activation: str = "swish"  # swish | tanh | relu (sb3_ppo: tanh | relu)
+    num_evals: int = 10
+    exit_penalty: Optional[float] = None
+
+
+@dataclass
 class TrainerConfig:
-    """How the model is fitted. ``rule``: maximal_subsolution | adam | sgd."""
+    """How the model is fitted. ``rule``: maximal_subsolution | adam | sgd | ppo | sb3_ppo."""
 
     name: str = "default"
     rule: str = "maximal_subsolution"
@@ -99,6 +129,7 @@ class TrainerConfig:
     w_positivity: float = 0.0
     push_start: float = 0.0
     push_end: float = 0.0
+    ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 @dataclass
@@ -208,8 +239,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                       "(|v| + sqrt(|v|^2 + 2q)): V will be overestimated where |u*| is larger "
                       "(MATH.md section 2)", stacklevel=2)
     m = cfg.model
-    if m.type not in ("gp", "mlp"):
-        raise ConfigError(f"model.type must be gp or mlp (got {m.type!r})")
+    if m.type not in ("gp", "mlp", "ppo"):
+        raise ConfigError(f"model.type must be gp, mlp or ppo (got {m.type!r})")
     _positive("model.spacing", m.spacing)
     _positive("model.lengthscale", m.lengthscale)
     _positive("model.jitter", m.jitter)
@@ -217,8 +248,15 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _int_at_least("model.width", m.width, 1)
     _int_at_least("model.depth", m.depth, 1)
     t = cfg.trainer
-    if t.rule not in ("maximal_subsolution", "adam", "sgd"):
-        raise ConfigError(f"trainer.rule must be maximal_subsolution, adam or sgd (got {t.rule!r})")
+    if t.rule not in ("maximal_subsolution", "adam", "sgd", "ppo", "sb3_ppo"):
+        raise ConfigError(f"trainer.rule must be maximal_subsolution, adam, sgd, ppo or sb3_ppo "
+                          f"(got {t.rule!r})")
+    if (t.rule in ("ppo", "sb3_ppo")) != (m.type == "ppo"):
+        raise ConfigError(f"model.type = ppo goes with trainer.rule = ppo or sb3_ppo (got model.type "
+                          f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train model=ppo "
+                          "(brax PPO) or model=ppo trainer=sb3_ppo")
+    if t.rule in ("ppo", "sb3_ppo"):
+        validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
     for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts",
               "polish_n_envs", "polish_n_steps"):
         _int_at_least(f"trainer.{k}", getattr(t, k), 1)
@@ -231,6 +269,40 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
     return cfg
+
+
+def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:
+    """Ranges of ``trainer.ppo`` and brax's divisibility constraint."""
+    for k in ("num_timesteps", "num_envs", "batch_size", "num_minibatches", "unroll_length",
+              "num_updates_per_batch", "num_evals"):
+        _int_at_least(f"trainer.ppo.{k}", getattr(p, k), 1)
+    for k in ("learning_rate", "reward_scaling"):
+        _positive(f"trainer.ppo.{k}", getattr(p, k))
+    _nonneg("trainer.ppo.entropy_cost", p.entropy_cost)
+    for k in ("gae_lambda", "clipping_epsilon"):
+        v = _finite(f"trainer.ppo.{k}", getattr(p, k))
+        if not 0.0 < v <= 1.0:
+            raise ConfigError(f"trainer.ppo.{k} must be in (0, 1] (got {v})")
+    if p.discounting is not None:
+        v = _finite("trainer.ppo.discounting", p.discounting)
+        if not 0.0 < v <= 1.0:
+            raise ConfigError(f"trainer.ppo.discounting must be in (0, 1] or null (got {v})")
+    if p.exit_penalty is not None:
+        _nonneg("trainer.ppo.exit_penalty", p.exit_penalty)
+    for k in ("policy_hidden", "value_hidden"):
+        sizes = getattr(p, k)
+        if not isinstance(sizes, (list, tuple)) or not sizes:
+            raise ConfigError(f"trainer.ppo.{k} must be a non-empty list of layer widths (got {sizes!r})")
+        for i, w in enumerate(sizes):
+            _int_at_least(f"trainer.ppo.{k}[{i}]", w, 1)
+    acts = ("tanh", "relu") if sb3 else ("swish", "tanh", "relu")
+    if p.activation not in acts:
+        raise ConfigError(f"trainer.ppo.activation must be one of {', '.join(acts)} (got {p.activation!r})")
+    if not sb3 and (p.batch_size * p.num_minibatches) % p.num_envs != 0:
+        raise ConfigError(f"trainer.ppo.batch_size * trainer.ppo.num_minibatches ({p.batch_size} * "
+                          f"{p.num_minibatches}) must be divisible by trainer.ppo.num_envs ({p.num_envs}) "
+                          "(brax PPO)")
+    return p
 
 
 # ----------------------------------------------------------------------------- builders

@@ -54,6 +54,11 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     out.mkdir(parents=True, exist_ok=True)
     shape = C.build_shape(cfg.element)
     env_params = C.build_env(cfg, shape)
+    if cfg.trainer.rule in ("ppo", "sb3_ppo"):  # the RL baselines (MATH.md section 7)
+        from hjb_jax.baselines import train_baseline
+
+        model, hist = train_baseline(cfg, shape, progress=cfg.progress)
+        return _finish(cfg, out, t_start, shape, env_params, model, hist, resolved)
     model = C.build_model(cfg)
     rule = C.build_rule(cfg)
     task = Task(env_params.cost, jnp.float32(cfg.discount))
@@ -75,6 +80,11 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         hist["env_steps"] += h2["env_steps"]
         for k in ("qp_converged", "qp_gap", "qp_dual"):
             hist[k] = h2[k]
+    return _finish(cfg, out, t_start, shape, env_params, model, hist, resolved)
+
+
+def _finish(cfg, out, t_start, shape, env_params, model, hist, resolved) -> dict:
+    """Evaluate, save, draw and write ``metrics.json`` (shared by every trainer)."""
     jax.block_until_ready(model)
     prim = Primitive(model=model, shape=shape, velocity=env_params.dynamics.velocity,
                      cost=env_params.cost, discount=jnp.float32(cfg.discount),

@@ -29,6 +29,7 @@ from hjb_jax import geometry
 from hjb_jax.cost import Cost
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
+from hjb_jax.models.ppo import PPOModel
 
 FORMAT_VERSION = 1
 
@@ -84,6 +85,9 @@ def model_spec(model) -> dict[str, Any]:
         return {"type": "mlp", "width": int(model.width),
                 "depth": int(model.depth), "input_scale": float(model.input_scale),
                 "value_scale": float(model.value_scale)}
+    if isinstance(model, PPOModel):
+        return {"type": "ppo", "policy_sizes": model.policy_sizes, "value_sizes": model.value_sizes,
+                "activation": model.activation, "squash": model.squash}
     raise TypeError(f"unknown model type {type(model).__name__}")
 
 
@@ -95,7 +99,9 @@ def _skeleton(spec: dict[str, Any]):
     if spec["type"] == "mlp":
         return MLPModel(jax.random.PRNGKey(0), spec["width"], spec["depth"], spec["input_scale"],
                         spec["value_scale"])
-    raise ValueError(f"primitive.json: model.type must be 'gp' or 'mlp' (got {spec['type']!r})")
+    if spec["type"] == "ppo":
+        return PPOModel.skeleton(spec["policy_sizes"], spec["value_sizes"], spec["activation"], spec["squash"])
+    raise ValueError(f"primitive.json: model.type must be 'gp', 'mlp' or 'ppo' (got {spec['type']!r})")
 
 
 def save_primitive(directory, prim: Primitive, config: dict | None = None,

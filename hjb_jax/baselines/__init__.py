@@ -1,1 +1,15 @@
 """Baselines the composed primitives are compared with (MATH.md section 7)."""
+
+
+def train_baseline(cfg, shape, progress: bool = True):
+    """``trainer.rule = ppo`` (brax) or ``sb3_ppo``: ``(PPOModel, history)`` for ``pipeline.run``."""
+    from hjb_jax import config as C
+
+    env_params = C.build_env(cfg, shape, exploring=False)  # actions bounded by u_max
+    if cfg.trainer.rule == "ppo":
+        from hjb_jax.baselines.ppo import train_ppo
+
+        return train_ppo(cfg, env_params, shape, progress=progress)
+    from hjb_jax.baselines.sb3 import train_sb3
+
+    return train_sb3(cfg, env_params, shape, progress=progress)

@@ -1,0 +1,170 @@
+"""brax PPO on the element task (MATH.md section 7), exported as a ``PPOModel``.
+
+``train_ppo`` runs ``brax.training.agents.ppo.train`` (unpatched) on
+:class:`hjb_jax.baselines.brax_env.ElementBraxEnv` and returns the model plus a
+history in the shape ``hjb_jax.pipeline.run`` expects (``train_seconds``,
+``env_steps``, per-checkpoint arrays). Not jittable as a whole: brax's loop is
+Python over jitted epochs. At each of brax's evaluation points the hook
+``policy_params_fn`` exports the current networks and, when an exact reference
+exists, records the policy cosine and V error on the evaluation grid, with the
+wall time since ``train()`` was called (compilation included).
+
+Discounting: ``gamma = exp(-lambda dt)`` when ``lambda > 0`` (0.99005 for
+lambda = 0.1, dt = 0.1), else 0.99 (``trainer.ppo.discounting`` overrides).
+With reward ``-dt C`` the critic is then minus the discounted cost to go.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+
+import jax
+import numpy as np
+
+from hjb_jax import config as C
+from hjb_jax import env as envlib
+from hjb_jax.models.ppo import PPOModel
+
+
+def discounting(cfg: C.TrainConfig) -> float:
+    """brax's ``discounting``: ``exp(-lambda dt)``, 0.99 when lambda = 0, or the configured value."""
+    p = cfg.trainer.ppo
+    if p.discounting is not None:
+        return float(p.discounting)
+    lam = float(cfg.discount)
+    return math.exp(-lam * cfg.env.dt) if lam > 0 else 0.99
+
+
+def _layers(variables) -> tuple[list, list]:
+    """Kernels and biases of a brax ``MLP`` (flax variables ``{'params': {'hidden_i': ...}}``)."""
+    p = variables["params"] if "params" in variables else variables
+    names = sorted(p, key=lambda k: int(k.split("_")[-1]))
+    return [np.asarray(p[n]["kernel"]) for n in names], [np.asarray(p[n]["bias"]) for n in names]
+
+
+def export_brax(params, u_max: float, reward_scaling: float, activation: str,
+                normalize_observations: bool) -> PPOModel:
+    """A ``PPOModel`` from brax's ``(normalizer_params, policy_params, value_params)``."""
+    norm, pol, val = params
+    if normalize_observations:
+        mean, std = np.asarray(norm.mean), np.asarray(norm.std)
+    else:
+        mean, std = np.zeros(2, np.float32), np.ones(2, np.float32)
+    vw, vb = _layers(val)
+    pw, pb = _layers(pol)
+    return PPOModel(mean, std, vw, vb, pw, pb, u_max, reward_scaling, activation, "tanh")
+
+
+def reference_on_grid(cfg: C.TrainConfig, shape):
+    """``(grid, V_ref, u_ref)`` on the evaluation disc, or ``None`` (no exact reference)."""
+    from hjb_jax import reference as ref
+
+    if cfg.reference == "none" or float(cfg.cost.q) <= 0 or float(cfg.cost.r) != 1.0:
+        return None
+    fn, _ = ref.reference(shape, np.asarray(cfg.element.velocity, float), float(cfg.cost.q),
+                          float(cfg.discount), method=cfg.reference)
+    grid = ref.evaluation_grid(shape, cfg.env.eval_radius, spacing=0.1)
+    Vr, ur = fn(grid)
+    return grid, Vr, ur
+
+
+def checkpoint_metrics(model, refgrid) -> dict[str, float]:
+    """Policy cosine / vector error and V error of ``model`` on the reference grid."""
+    from hjb_jax.evaluate import compare
+
+    if refgrid is None:
+        return {}
+    grid, Vr, ur = refgrid
+    m = compare(model.value(grid), model.policy(grid), Vr, ur)
+    return {k: float(m[k]) for k in ("policy_cosine", "policy_rel_error", "value_rel_rmse")}
+
+
+def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, progress: bool = True,
+              refgrid=None):
+    """Train brax PPO on the element task; returns ``(PPOModel, history)``.
+
+    Args:
+        cfg: the run configuration (``cfg.trainer.ppo`` holds brax's arguments).
+        env_params: the element task with ``u_bound = u_max``.
+        shape: the element shape, for the checkpoint reference (default: ``env_params.shape``).
+        progress: print one line per brax evaluation point.
+        refgrid: ``(grid, V_ref, u_ref)`` for the checkpoint metrics (default: computed
+            from ``cfg`` when an exact reference exists).
+
+    Returns:
+        ``(model, hist)``; ``hist`` has ``train_seconds``, ``env_steps`` and arrays per
+        checkpoint: ``step``, ``walltime``, ``eval_return``, ``loss`` (brax's total loss,
+        NaN at step 0), ``policy_cosine``, ``value_rel_rmse`` (NaN without reference).
+    """
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as ppo
+
+    from hjb_jax.baselines.brax_env import ElementBraxEnv
+    from hjb_jax.models.ppo import ACTIVATIONS
+
+    C.validate_ppo(cfg.trainer.ppo)
+    p = cfg.trainer.ppo
+    shape = env_params.shape if shape is None else shape
+    refgrid = reference_on_grid(cfg, shape) if refgrid is None else refgrid
+    env = ElementBraxEnv(env_params, p.exit_penalty, float(cfg.discount))
+    factory = functools.partial(ppo_networks.make_ppo_networks,
+                                policy_hidden_layer_sizes=tuple(p.policy_hidden),
+                                value_hidden_layer_sizes=tuple(p.value_hidden),
+                                activation=ACTIVATIONS[p.activation])
+    u_max = float(env_params.u_bound)
+    rows: dict[int, dict] = {}  # by env step; brax calls the two hooks in either order
+    t0 = [time.perf_counter()]
+
+    def row(step):
+        return rows.setdefault(int(step), {"step": int(step)})
+
+    def report(r):
+        if progress and "eval_return" in r and "walltime" in r:
+            print(f"[ppo] step {r['step']:>9,d}  {r['walltime']:6.1f} s  eval return "
+                  f"{r['eval_return']:8.3f}  policy cosine {r.get('policy_cosine', float('nan')):.3f}",
+                  flush=True)
+
+    def on_params(step, make_policy, params):
+        model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations)
+        r = row(step)
+        r.update(walltime=time.perf_counter() - t0[0], **checkpoint_metrics(model, refgrid))
+        report(r)
+
+    def on_progress(step, metrics):
+        r = row(step)
+        r.update(eval_return=float(metrics.get("eval/episode_reward", np.nan)),
+                 loss=float(metrics.get("training/total_loss", np.nan)))
+        report(r)
+
+    t0[0] = time.perf_counter()
+    make_policy, params, _ = ppo.train(
+        environment=env, num_timesteps=p.num_timesteps, episode_length=cfg.env.max_steps,
+        num_envs=p.num_envs, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
+        unroll_length=p.unroll_length, num_updates_per_batch=p.num_updates_per_batch,
+        learning_rate=p.learning_rate, entropy_cost=p.entropy_cost, discounting=discounting(cfg),
+        gae_lambda=p.gae_lambda, clipping_epsilon=p.clipping_epsilon, reward_scaling=p.reward_scaling,
+        normalize_observations=p.normalize_observations, network_factory=factory, seed=cfg.seed,
+        num_evals=p.num_evals, num_eval_envs=128, deterministic_eval=True,
+        progress_fn=on_progress, policy_params_fn=on_params)
+    jax.block_until_ready(params)
+    train_seconds = time.perf_counter() - t0[0]
+    model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations)
+    rows = [rows[k] for k in sorted(rows)]
+    hist = {"train_seconds": train_seconds, "env_steps": int(rows[-1]["step"] if rows else p.num_timesteps)}
+    for k in ("step", "walltime", "eval_return", "loss", "policy_cosine", "policy_rel_error",
+              "value_rel_rmse"):
+        hist[k] = np.asarray([r.get(k, np.nan) for r in rows], np.float64)
+    return model, hist
+
+
+def time_to_cosine(hist: dict, target: float = 0.95) -> tuple[float, int] | None:
+    """``(wall seconds, env steps)`` at the first checkpoint with ``policy_cosine >= target``, or None."""
+    cos = np.asarray(hist.get("policy_cosine", []))
+    hit = np.flatnonzero(cos >= target)
+    if hit.size == 0:
+        return None
+    i = int(hit[0])
+    return float(hist["walltime"][i]), int(hist["step"][i])
+
