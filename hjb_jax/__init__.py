@@ -6,4 +6,15 @@ Nothing is written on import, and Hydra is imported only by ``hjb_jax.cli``.
 from hjb_jax.primitive import Primitive, load_primitive, save_primitive
 
 __all__ = ["Primitive", "load_primitive", "save_primitive"]
+
+
+def _register_gym() -> None:
+    """``gymnasium.make("hjb_jax/Element-v0")`` (``hjb_jax.gym_env``); the module loads on first make."""
+    import gymnasium
+
+    if "hjb_jax/Element-v0" not in gymnasium.registry:
+        gymnasium.register(id="hjb_jax/Element-v0", entry_point="hjb_jax.gym_env:ElementGymEnv")
+
+
+_register_gym()
 __version__ = "0.1.0"

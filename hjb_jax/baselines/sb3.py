@@ -1,0 +1,115 @@
+"""Stable-Baselines3 PPO (the paper's baseline) on the gymnasium face, exported as a ``PPOModel``.
+
+Needs the ``[sb3]`` extra (``stable-baselines3``, ``torch==2.13.0``). The agent is
+SB3's ``MlpPolicy`` with separate policy and value MLPs (``trainer.ppo.policy_hidden``
+/ ``value_hidden``, ``activation`` tanh or relu) and no observation normalisation.
+Its arrays are copied into a :class:`hjb_jax.models.ppo.PPOModel` (torch
+``Linear`` weights transposed; the mean action is ``clip(action_net(.), -1, 1)``,
+as SB3 clips actions to the ``Box``); the primitive holds no pickle.
+
+``trainer.ppo`` maps to SB3's arguments as: ``num_envs`` -> ``n_envs`` (a
+``DummyVecEnv``), ``unroll_length`` -> ``n_steps``, ``num_minibatches`` ->
+``batch_size = n_envs * n_steps / num_minibatches``, ``num_updates_per_batch`` ->
+``n_epochs``, ``learning_rate``, ``entropy_cost`` -> ``ent_coef``, ``discounting`` ->
+``gamma``, ``gae_lambda``, ``clipping_epsilon`` -> ``clip_range``. Not jittable:
+SB3 steps one gymnasium env at a time (one jitted ``env_step`` per step).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from hjb_jax import config as C
+from hjb_jax import env as envlib
+from hjb_jax.models.ppo import PPOModel
+
+
+def _linears(seq) -> list:
+    import torch
+
+    return [m for m in seq.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def export_sb3(model, u_max: float, activation: str) -> PPOModel:
+    """A ``PPOModel`` from an SB3 ``PPO`` with an ``MlpPolicy`` (separate pi / vf nets)."""
+    pol = model.policy
+    pi = _linears(pol.mlp_extractor.policy_net) + [pol.action_net]
+    vf = _linears(pol.mlp_extractor.value_net) + [pol.value_net]
+    w = lambda layers: [lin.weight.detach().cpu().numpy().T for lin in layers]  # noqa: E731
+    b = lambda layers: [lin.bias.detach().cpu().numpy() for lin in layers]  # noqa: E731
+    return PPOModel(np.zeros(2), np.ones(2), w(vf), b(vf), w(pi), b(pi), u_max, 1.0, activation, "clip")
+
+
+def gym_kwargs(cfg: C.TrainConfig) -> dict:
+    """Keyword arguments of ``hjb_jax/Element-v0`` for the task of ``cfg``."""
+    e, ev = cfg.element, cfg.env
+    return {"kind": e.kind, "width": e.width, "height": e.height, "radius": e.radius,
+            "vertices": e.vertices, "velocity": list(e.velocity), "q": cfg.cost.q, "r": cfg.cost.r,
+            "dt": ev.dt, "max_steps": ev.max_steps, "domain_radius": ev.domain_radius, "u_max": cfg.u_max,
+            "near_fraction": ev.near_fraction, "near_band": ev.near_band, "discount": cfg.discount,
+            "exit_penalty": cfg.trainer.ppo.exit_penalty}
+
+
+def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, progress: bool = True):
+    """Train SB3 PPO; returns ``(PPOModel, history)`` like ``hjb_jax.baselines.ppo.train_ppo``."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from hjb_jax.baselines.ppo import checkpoint_metrics, discounting, reference_on_grid
+    from hjb_jax.gym_env import ElementGymEnv
+
+    p = C.validate_ppo(cfg.trainer.ppo, sb3=True)
+    if cfg.element.kind == "random_polygon":
+        raise C.ConfigError("trainer.rule = sb3_ppo supports element.kind rectangle, circle or polygon")
+    shape = env_params.shape if shape is None else shape
+    refgrid = reference_on_grid(cfg, shape)
+    torch.manual_seed(cfg.seed)
+    venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=gym_kwargs(cfg))
+    n_batch = p.num_envs * p.unroll_length
+    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[p.activation]
+    agent = PPO("MlpPolicy", venv, n_steps=p.unroll_length, batch_size=max(1, n_batch // p.num_minibatches),
+                n_epochs=p.num_updates_per_batch, learning_rate=p.learning_rate, ent_coef=p.entropy_cost,
+                gamma=discounting(cfg), gae_lambda=p.gae_lambda, clip_range=p.clipping_epsilon,
+                policy_kwargs={"net_arch": {"pi": list(p.policy_hidden), "vf": list(p.value_hidden)},
+                               "activation_fn": act},
+                seed=cfg.seed, device="cpu", verbose=0)
+    u_max = float(cfg.u_max)
+    rows: list[dict] = []
+    every = max(n_batch, p.num_timesteps // p.num_evals)
+    t0 = time.perf_counter()
+
+    class Checkpoints(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.next = 0
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:
+            if self.num_timesteps >= self.next:
+                self.next += every
+                m = checkpoint_metrics(export_sb3(self.model, u_max, p.activation), refgrid)
+                ep = [e["r"] for e in self.model.ep_info_buffer] if self.model.ep_info_buffer else []
+                r = {"step": int(self.num_timesteps), "walltime": time.perf_counter() - t0,
+                     "eval_return": float(np.mean(ep)) if ep else np.nan, "loss": np.nan, **m}
+                rows.append(r)
+                if progress:
+                    print(f"[sb3] step {r['step']:>9,d}  {r['walltime']:6.1f} s  train return "
+                          f"{r['eval_return']:8.3f}  policy cosine {r.get('policy_cosine', np.nan):.3f}",
+                          flush=True)
+
+    agent.learn(total_timesteps=p.num_timesteps, callback=Checkpoints())
+    train_seconds = time.perf_counter() - t0
+    model = export_sb3(agent, u_max, p.activation)
+    rows.append({"step": int(agent.num_timesteps), "walltime": train_seconds, "loss": np.nan,
+                 **checkpoint_metrics(model, refgrid)})
+    hist = {"train_seconds": train_seconds, "env_steps": int(agent.num_timesteps)}
+    for k in ("step", "walltime", "eval_return", "loss", "policy_cosine", "policy_rel_error",
+              "value_rel_rmse"):
+        hist[k] = np.asarray([r.get(k, np.nan) for r in rows], np.float64)
+    return model, hist
