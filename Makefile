@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo lint bench reproduce clean
+.PHONY: install test test-slow demo lint bench reproduce clean compare compare-quick
 
 install: $(STAMP)
 
@@ -28,6 +28,13 @@ lint: install
 
 bench: install
 	$(BIN)/python experiments/bench.py
+
+# HJB-GP / HJB-MLP / brax PPO side by side, plus the street crossing (experiments/out/compare/)
+compare: install
+	$(BIN)/python experiments/compare_ppo.py
+
+compare-quick: install
+	$(BIN)/python experiments/compare_ppo.py --quick
 
 clean:
 	rm -rf $(VENV) outputs multirun demo_out
