@@ -8,7 +8,10 @@
    - ``moving``: the 4x2 car at ``[0.8, 0]``, ``discount = 0`` (reference Eq. (9));
 
    with ``hjb-gp`` (default trainer), ``hjb-mlp`` (``model=mlp``) and ``ppo``
-   (``model=ppo``: brax PPO, ``conf/trainer/ppo.yaml``); ``--sb3`` adds SB3 PPO.
+   (``model=ppo``: brax PPO, ``conf/trainer/ppo.yaml``, actions bounded by
+   ``u_max = 1``); on the moving case also ``ppo-u3`` (actions bounded by 3, as the
+   HJB learner's exploration: ``|u*|`` of Eq. (9) reaches 2.08 behind the car);
+   ``--sb3`` adds SB3 PPO.
 2. Reports V relative RMSE, policy cosine and vector error against the exact
    references, env steps, training time, and the wall time to a mean policy
    cosine of 0.95. For PPO that is the first brax evaluation point (every
@@ -50,6 +53,8 @@ METHODS = {
     "hjb-gp": [],
     "hjb-mlp": ["model=mlp"],
     "ppo": ["model=ppo", "trainer.ppo.num_evals=20"],
+    # actions bounded by 3 (env.explore_u_max) instead of u_max = 1: |u*| reaches 2.08 behind the car
+    "ppo-u3": ["model=ppo", "trainer.ppo.num_evals=20", "trainer.ppo.action_bound=3.0"],
     "sb3-ppo": ["model=ppo", "trainer=sb3_ppo"],
 }
 QUICK = {
@@ -59,6 +64,8 @@ QUICK = {
             "trainer.ppo.num_minibatches=4", "trainer.ppo.num_evals=3"],
     "sb3-ppo": ["trainer.ppo.num_timesteps=4096", "trainer.ppo.num_evals=2"],
 }
+QUICK["ppo-u3"] = QUICK["ppo"]
+ONLY = {"ppo-u3": ("moving",)}  # methods run on some cases only
 
 
 def compose_cfg(overrides: list[str]):
@@ -179,7 +186,7 @@ def report(res: dict, a, methods: list[str], hw: str, wall: float) -> str:
              " time to cosine 0.95 |",
              "|---|---|---|---|---|---|---|---|"]
     for case in CASES:
-        for m in methods:
+        for m in res["train"][case]:
             r = res["train"][case][m]
             t = r["time_to_cos95"]
             ts = ("not reached" if t is None else
@@ -188,7 +195,8 @@ def report(res: dict, a, methods: list[str], hw: str, wall: float) -> str:
                          f"{_f(r.get('policy_rel_error'))} | {r['env_steps']:,d} | {r['train_seconds']:.0f} | {ts} |")
     lines += ["", f"Street crossing (`conf/scenario/street_crossing.yaml`, 8 cars at 0.8 in two lanes), "
               f"{a.episodes} seeds from seed {a.seed}; goal primitives from `element=goal discount=0`, "
-              "the car primitive is the `moving` one above; default composer settings.", "",
+              "the car primitive is the `moving` one above (ppo unless named); default composer settings"
+              " (`u_max = 1`).", "",
               "| controller | goal + car primitives | success | collision | timeout | min clearance |"
               " CBF violation rate | infeasible |", "|---|---|---|---|---|---|---|---|"]
     for name, r in res["compose"].items():
@@ -222,6 +230,8 @@ def main(argv=None) -> int:
     for case, over in CASES.items():
         res["train"][case], dirs[case] = {}, {}
         for m in methods:
+            if case not in ONLY.get(m, (case,)):
+                continue
             d = out / case / m
             res["train"][case][m] = train(over + METHODS[m] + extra(m), d)
             dirs[case][m] = d
@@ -230,9 +240,11 @@ def main(argv=None) -> int:
     for m in ("ppo", "hjb-gp"):
         goals[m] = out / "goal" / m
         res["goal"][m] = train(["element=goal", "discount=0"] + METHODS[m] + extra(m), goals[m])
-    for name, (ctrl, m) in {"ppo": ("learned", "ppo"), "hjb-gp": ("learned", "hjb-gp"),
-                            "oracle": ("oracle", "hjb-gp")}.items():
-        res["compose"][name] = compose(ctrl, out / "street" / name, goals[m], dirs["moving"][m], a.episodes, a.seed)
+    runs = {"ppo": ("learned", "ppo", "ppo"), "ppo + ppo-u3 car": ("learned", "ppo", "ppo-u3"),
+            "hjb-gp": ("learned", "hjb-gp", "hjb-gp"), "oracle": ("oracle", "hjb-gp", "hjb-gp")}
+    for name, (ctrl, g, car) in runs.items():
+        res["compose"][name] = compose(ctrl, out / "street" / name.replace(" + ", "_").replace(" ", "_"),
+                                       goals[g], dirs["moving"][car], a.episodes, a.seed)
     wall = time.perf_counter() - t0
     hw = hardware()
     res.update(hardware=hw, wall_seconds=wall, quick=a.quick, seed=a.seed, episodes=a.episodes)

@@ -75,8 +75,11 @@ class PPOConfig:
 
     ``discounting = None`` picks ``exp(-discount * env.dt)`` for ``discount > 0``
     and 0.99 for ``discount = 0``. ``exit_penalty = None`` picks the default of
-    ``hjb_jax.baselines.brax_env.default_exit_penalty``. ``num_timesteps`` rounds
-    up to whole brax epochs. Field names follow brax's ``ppo.train`` arguments.
+    ``hjb_jax.baselines.task.default_exit_penalty``. ``action_bound = None``
+    bounds actions by ``u_max``; a larger bound (e.g. ``env.explore_u_max``) lets
+    PPO represent ``|u*| > u_max`` (behind a moving element), as the HJB learner
+    does. ``num_timesteps`` rounds up to whole brax epochs. Field names follow
+    brax's ``ppo.train`` arguments.
     """
 
     num_timesteps: int = 1_000_000
@@ -97,6 +100,7 @@ class PPOConfig:
     activation: str = "swish"  # swish | tanh | relu (sb3_ppo: tanh | relu)
     num_evals: int = 10
     exit_penalty: Optional[float] = None
+    action_bound: Optional[float] = None
 
 
 @dataclass
@@ -289,6 +293,8 @@ def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:
             raise ConfigError(f"trainer.ppo.discounting must be in (0, 1] or null (got {v})")
     if p.exit_penalty is not None:
         _nonneg("trainer.ppo.exit_penalty", p.exit_penalty)
+    if p.action_bound is not None:
+        _positive("trainer.ppo.action_bound", p.action_bound)
     for k in ("policy_hidden", "value_hidden"):
         sizes = getattr(p, k)
         if not isinstance(sizes, (list, tuple)) or not sizes:

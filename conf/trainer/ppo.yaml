@@ -24,3 +24,4 @@ ppo:
   activation: swish
   num_evals: 10
   exit_penalty: null
+  action_bound: null   # null: u_max; e.g. 3.0 lets |u*| exceed u_max behind a moving element

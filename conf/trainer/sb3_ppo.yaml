@@ -23,3 +23,4 @@ ppo:
   activation: tanh
   num_evals: 10
   exit_penalty: null
+  action_bound: null

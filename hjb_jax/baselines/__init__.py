@@ -3,9 +3,15 @@
 
 def train_baseline(cfg, shape, progress: bool = True):
     """``trainer.rule = ppo`` (brax) or ``sb3_ppo``: ``(PPOModel, history)`` for ``pipeline.run``."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
     from hjb_jax import config as C
 
-    env_params = C.build_env(cfg, shape, exploring=False)  # actions bounded by u_max
+    env_params = C.build_env(cfg, shape, exploring=False)  # actions bounded by u_max ...
+    bound = cfg.trainer.ppo.action_bound
+    if bound is not None:  # ... or by trainer.ppo.action_bound
+        env_params = eqx.tree_at(lambda e: e.u_bound, env_params, jnp.float32(bound))
     if cfg.trainer.rule == "ppo":
         from hjb_jax.baselines.ppo import train_ppo
 

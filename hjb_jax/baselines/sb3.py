@@ -42,12 +42,13 @@ def export_sb3(model, u_max: float, activation: str) -> PPOModel:
     return PPOModel(np.zeros(2), np.ones(2), w(vf), b(vf), w(pi), b(pi), u_max, 1.0, activation, "clip")
 
 
-def gym_kwargs(cfg: C.TrainConfig) -> dict:
-    """Keyword arguments of ``hjb_jax/Element-v0`` for the task of ``cfg``."""
+def gym_kwargs(cfg: C.TrainConfig, env_params: envlib.EnvParams) -> dict:
+    """Keyword arguments of ``hjb_jax/Element-v0`` for the task of ``cfg`` (action bound ``env_params.u_bound``)."""
     e, ev = cfg.element, cfg.env
     return {"kind": e.kind, "width": e.width, "height": e.height, "radius": e.radius,
             "vertices": e.vertices, "velocity": list(e.velocity), "q": cfg.cost.q, "r": cfg.cost.r,
-            "dt": ev.dt, "max_steps": ev.max_steps, "domain_radius": ev.domain_radius, "u_max": cfg.u_max,
+            "dt": ev.dt, "max_steps": ev.max_steps, "domain_radius": ev.domain_radius,
+            "u_max": float(env_params.u_bound),
             "near_fraction": ev.near_fraction, "near_band": ev.near_band, "discount": cfg.discount,
             "exit_penalty": cfg.trainer.ppo.exit_penalty}
 
@@ -68,7 +69,7 @@ def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, prog
     shape = env_params.shape if shape is None else shape
     refgrid = reference_on_grid(cfg, shape)
     torch.manual_seed(cfg.seed)
-    venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=gym_kwargs(cfg))
+    venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=gym_kwargs(cfg, env_params))
     n_batch = p.num_envs * p.unroll_length
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[p.activation]
     agent = PPO("MlpPolicy", venv, n_steps=p.unroll_length, batch_size=max(1, n_batch // p.num_minibatches),
@@ -77,7 +78,7 @@ def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, prog
                 policy_kwargs={"net_arch": {"pi": list(p.policy_hidden), "vf": list(p.value_hidden)},
                                "activation_fn": act},
                 seed=cfg.seed, device="cpu", verbose=0)
-    u_max = float(cfg.u_max)
+    u_max = float(env_params.u_bound)
     rows: list[dict] = []
     every = max(n_batch, p.num_timesteps // p.num_evals)
     t0 = time.perf_counter()
