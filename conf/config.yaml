@@ -5,6 +5,7 @@ defaults:
   - trainer: default
   - model: gp
   - cost: default
+  - optional trainer_model: ${trainer}  # trainer=ppo / sb3_ppo imply model.type=ppo
   - _self_
 
 discount: 0.1

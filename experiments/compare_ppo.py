@@ -8,7 +8,7 @@
    - ``moving``: the 4x2 car at ``[0.8, 0]``, ``discount = 0`` (reference Eq. (9));
 
    with ``hjb-gp`` (default trainer), ``hjb-mlp`` (``model=mlp``) and ``ppo``
-   (``model=ppo``: brax PPO, ``conf/trainer/ppo.yaml``, actions bounded by
+   (``trainer=ppo``: brax PPO, ``conf/trainer/ppo.yaml``, actions bounded by
    ``u_max = 1``); on the moving case also ``ppo-u3`` (actions bounded by 3, as the
    HJB learner's exploration: ``|u*|`` of Eq. (9) reaches 2.08 behind the car);
    ``--sb3`` adds SB3 PPO.
@@ -52,10 +52,10 @@ CASES = {
 METHODS = {
     "hjb-gp": [],
     "hjb-mlp": ["model=mlp"],
-    "ppo": ["model=ppo", "trainer.ppo.num_evals=20"],
+    "ppo": ["trainer=ppo", "trainer.ppo.num_evals=20"],
     # actions bounded by 3 (env.explore_u_max) instead of u_max = 1: |u*| reaches 2.08 behind the car
-    "ppo-u3": ["model=ppo", "trainer.ppo.num_evals=20", "trainer.ppo.action_bound=3.0"],
-    "sb3-ppo": ["model=ppo", "trainer=sb3_ppo"],
+    "ppo-u3": ["trainer=ppo", "trainer.ppo.num_evals=20", "trainer.ppo.action_bound=3.0"],
+    "sb3-ppo": ["trainer=sb3_ppo"],
 }
 QUICK = {
     "hjb-gp": ["trainer.n_envs=100", "trainer.n_steps=20"],

@@ -257,8 +257,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                           f"(got {t.rule!r})")
     if (t.rule in ("ppo", "sb3_ppo")) != (m.type == "ppo"):
         raise ConfigError(f"model.type = ppo goes with trainer.rule = ppo or sb3_ppo (got model.type "
-                          f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train model=ppo "
-                          "(brax PPO) or model=ppo trainer=sb3_ppo")
+                          f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train trainer=ppo "
+                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo")
     if t.rule in ("ppo", "sb3_ppo"):
         validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
     for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts",

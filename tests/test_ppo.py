@@ -204,14 +204,14 @@ def test_ppo_config_errors_name_the_field():
         C.validate(_ppo_cfg(num_envs=0))
     cfg = _ppo_cfg()
     cfg.model.type = "gp"
-    with pytest.raises(C.ConfigError, match="model=ppo"):
+    with pytest.raises(C.ConfigError, match="trainer=ppo"):
         C.validate(cfg)
     with pytest.raises(C.ConfigError, match="trainer.ppo.nope"):
         C.from_dict(C.TrainConfig, {"trainer": {"ppo": {"nope": 1}}})
     C.validate(_ppo_cfg())
 
 
-def test_hydra_model_ppo_selects_the_ppo_trainer():
+def test_hydra_trainer_ppo_selects_the_ppo_model():
     from hydra import compose, initialize_config_dir
 
     from hjb_jax.cli import CONF_DIR
@@ -219,12 +219,15 @@ def test_hydra_model_ppo_selects_the_ppo_trainer():
 
     _register()
     with initialize_config_dir(CONF_DIR, version_base=None):
-        for over, rule in ((["model=ppo"], "ppo"), (["model=ppo", "trainer=sb3_ppo"], "sb3_ppo")):
+        for over, rule in ((["trainer=ppo"], "ppo"), (["model=ppo"], "ppo"), (["trainer=sb3_ppo"], "sb3_ppo"),
+                           (["model=ppo", "trainer=sb3_ppo"], "sb3_ppo")):
             c = compose("config", overrides=over)
             assert c.model.type == "ppo" and c.trainer.rule == rule and "ppo" in c.out_dir
             from omegaconf import OmegaConf
 
             C.validate(C.from_dict(C.TrainConfig, OmegaConf.to_container(c, resolve=True)))
+        c = compose("config", overrides=["model=mlp"])
+        assert c.model.type == "mlp" and c.trainer.name == "mlp"
 
 
 def test_sb3_check_env_and_export():

@@ -2,7 +2,7 @@
 # Reward -dt C, contact ends the episode, leaving the disc costs trainer.ppo.exit_penalty
 # (null: an upper bound of the cost to go). discounting null: exp(-discount * env.dt), or
 # 0.99 when discount = 0. 64x64 networks and lr 1e-3 as measured in shared/NOTES-brax.md.
-# Use it as `hjb-train model=ppo` (model/ppo.yaml selects this trainer and sets model.type).
+# `hjb-train trainer=ppo` (or model=ppo) also sets model.type=ppo (conf/trainer_model/ppo.yaml).
 name: ppo
 rule: ppo
 ppo:

@@ -1,5 +1,5 @@
 # Stable-Baselines3 PPO (the paper's baseline) through the gymnasium face
-# (hjb_jax.baselines.sb3; needs pip install '.[sb3]'). Use: hjb-train model=ppo trainer=sb3_ppo.
+# (hjb_jax.baselines.sb3; needs pip install '.[sb3]'). Use: hjb-train trainer=sb3_ppo (sets model.type=ppo).
 # SB3's defaults (n_steps 2048 in total per rollout, batch 64, 10 epochs, lr 3e-4, tanh MLPs
 # 64x64); unroll_length is SB3's n_steps per env, batch = num_envs * unroll_length / num_minibatches.
 name: sb3_ppo
