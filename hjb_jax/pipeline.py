@@ -102,7 +102,7 @@ def _finish(cfg, out, t_start, shape, env_params, model, hist, resolved) -> dict
 
         warnings.warn(f"the critic QP stopped short of its tolerance (gap {metrics['qp_gap']:.2g}, relative "
                       f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
-                      "trainer.qp_iters or more transitions may help", stacklevel=2)
+                      "trainer.qp_iters or more transitions may help", stacklevel=3)
     resolved = resolved if resolved is not None else C.to_dict(cfg)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     with open(out / "history.jsonl", "w") as f:
