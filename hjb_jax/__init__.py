@@ -6,6 +6,7 @@ Nothing is written on import, and Hydra is imported only by ``hjb_jax.cli``.
 from hjb_jax.primitive import Primitive, load_primitive, save_primitive
 
 __all__ = ["Primitive", "load_primitive", "save_primitive"]
+__version__ = "0.1.0"
 
 
 def _register_gym() -> None:
@@ -17,4 +18,3 @@ def _register_gym() -> None:
 
 
 _register_gym()
-__version__ = "0.1.0"
