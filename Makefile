@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo lint bench bench-quick bench-batch reproduce fuzz clean
+.PHONY: install test test-slow demo lint bench bench-quick bench-batch reproduce fuzz compare compare-quick clean
 
 install: $(STAMP)
 
@@ -40,6 +40,13 @@ reproduce: install
 
 fuzz: install
 	$(BIN)/python experiments/fuzz.py --n 1000
+
+# HJB-GP / HJB-MLP / brax PPO side by side, plus the street crossing (experiments/out/compare/)
+compare: install
+	$(BIN)/python experiments/compare_ppo.py
+
+compare-quick: install
+	$(BIN)/python experiments/compare_ppo.py --quick
 
 clean:
 	rm -rf $(VENV) outputs multirun demo_out

@@ -111,6 +111,15 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     out.mkdir(parents=True, exist_ok=True)
     shape = C.build_shape(cfg.element)
     env_params = C.build_env(cfg, shape)
+    if cfg.trainer.rule in ("ppo", "sb3_ppo"):  # the RL baselines (MATH.md section 7)
+        from hjb_jax.baselines import train_baseline
+
+        if cfg.resume:
+            raise C.ConfigError(f"resume=true is not available for trainer.rule={cfg.trainer.rule} (the PPO "
+                                "baselines train in one call of their library, without train-state checkpoints)")
+        model, hist = train_baseline(cfg, shape, progress=cfg.progress)
+        resolved = resolved if resolved is not None else C.to_dict(cfg)
+        return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
     model = C.build_model(cfg)
     rule = C.build_rule(cfg)
     task = Task(env_params.cost, jnp.float32(cfg.discount))
@@ -180,7 +189,7 @@ def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict,
 
         warnings.warn(f"the critic QP stopped short of its tolerance (gap {metrics['qp_gap']:.2g}, relative "
                       f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
-                      "trainer.qp_iters or more transitions may help", stacklevel=2)
+                      "trainer.qp_iters or more transitions may help", stacklevel=3)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     if cfg.figures:
         from hjb_jax import plotting
