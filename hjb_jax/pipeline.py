@@ -118,6 +118,9 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
             raise C.ConfigError(f"resume=true is not available for trainer.rule={cfg.trainer.rule} (the PPO "
                                 "baselines train in one call of their library, without train-state checkpoints)")
         model, hist = train_baseline(cfg, shape, progress=cfg.progress)
+        rows = {k: v for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 1}
+        if rows:  # one line per PPO evaluation point
+            _History(out / "history.jsonl", 0).append(len(next(iter(rows.values()))), rows)
         resolved = resolved if resolved is not None else C.to_dict(cfg)
         return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
     model = C.build_model(cfg)
