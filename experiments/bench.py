@@ -85,20 +85,27 @@ def table(m: dict, seconds: dict) -> str:
     if lr:
         res = {r["learner"]: r for r in lr["results"]}
         gp = res.get("gp")
-        names = {"gp": "HJB-GP default", "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP",
+        names = {"gp": "HJB-GP default", "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP (default trainer)",
                  "ppo": "brax PPO", "sb3": "SB3 PPO"}
+
+        def t(r):
+            cos = (f"cos 0.95 in {r['cos_seconds']:.1f} s ({r['cos_env_steps']:,} steps)" if r["cos_reached"]
+                   else f"cos 0.95 not reached in {r['cos_seconds']:.0f} s (best {r['cos_cos']:.3f})")
+            both = (f"; + rmse 0.05 in {r['seconds']:.1f} s" if r["reached"]
+                    else f"; rmse 0.05 not reached (best {r['rmse']:.3f})")
+            return cos + both
+
         for k, r in res.items():
-            t = (f"{r['seconds']:.1f} s, {r['env_steps']:,} steps" if r["reached"]
-                 else f"not reached in {r['seconds']:.0f} s (cos {r['cos']:.3f}, rmse {r['rmse']:.3f})")
             if k == "gp":
-                L.append(f"| time to cos 0.95 & rmse 0.05: {names[k]} (compile {r['compile_seconds']:.0f} s "
-                         f"apart) | {t} | | | |")
+                L.append(f"| learner time to quality, {names[k]} (compile {r['compile_seconds']:.0f} s apart, "
+                         f"{r['runs']} runs) | {t(r)} | | | |")
                 continue
-            ratio = (f"{r['seconds'] / gp['seconds']:.1f}x" if gp and gp["reached"] and r["reached"] else
-                     (f">{r['seconds'] / gp['seconds']:.1f}x" if gp and gp["reached"] else "n/a"))
-            goal = {"ppo": ">= 10x", "sb3": ">= 100x"}.get(k, "")
-            L.append(f"| time to target: {names[k]} vs HJB-GP | HJB-GP {gp['seconds']:.1f} s | {t} | {ratio} | "
-                     f"{goal} |")
+            ok = gp and gp["cos_reached"]
+            ratio = ((f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
+                      else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x") if ok else "n/a")
+            goal = {"ppo": "HJB-GP >= 10x faster", "sb3": "HJB-GP >= 100x faster"}.get(k, "")
+            L.append(f"| learner time to quality, {names[k]} ({r['runs']} runs) vs HJB-GP | "
+                     f"{gp['cos_seconds']:.1f} s | {t(r)} | {ratio} | {goal} |")
     env = _load("env")
     if env:
         L.append(f"| env steps/s: vmapped element env ({env['n_envs']} envs) vs gymnasium "

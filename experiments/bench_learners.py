@@ -47,11 +47,14 @@ def _cfg(learner: str, seed: int):
     cfg = C.TrainConfig()
     cfg.seed, cfg.discount, cfg.progress, cfg.figures = seed, 0.1, False, False
     root = Path(__file__).resolve().parents[1] / "conf" / "trainer"
-    name = {"gp": "default", "paper": "paper", "mlp": "mlp", "ppo": "ppo"}[learner]
+    name = {"gp": "default", "paper": "paper", "mlp": "mlp", "ppo": "ppo", "sb3": "sb3_ppo"}[learner]
     t = OmegaConf.to_container(OmegaConf.load(root / f"{name}.yaml"))
     cfg.trainer = C.from_dict(C.TrainerConfig, t, "trainer.")
     if learner == "mlp":
         cfg.model.type = "mlp"
+    if learner in ("ppo", "sb3"):
+        cfg.model.type = "ppo"
+        cfg.trainer.ppo.num_evals = 25 if learner == "ppo" else 10  # the resolution of its trace
     return C.validate(cfg)
 
 
@@ -115,54 +118,77 @@ def run_hjb(learner: str, seed: int, cap: float) -> dict:
     return {"trace": trace, "compile_seconds": clock["compile"]}
 
 
-def reached(trace: list[dict]) -> dict | None:
+def run_ppo(learner: str, seed: int, cap: float) -> dict:
+    """brax PPO (``ppo``) or SB3 PPO (``sb3``) at its default budget; the trace is its evaluation points.
+
+    Their clocks include compilation (brax compiles inside ``ppo.train``; the time of
+    each evaluation point runs from the ``train`` call), so ``compile_seconds`` is NaN.
+    """
+    from hjb_jax import config as C
+    from hjb_jax.baselines import train_baseline
+
+    cfg = _cfg(learner, seed)
+    _, hist = train_baseline(cfg, C.build_shape(cfg.element), progress=False)
+    trace = [{"seconds": float(w), "env_steps": int(st), "rmse": float(r), "cos": float(c)}
+             for w, st, r, c in zip(hist["walltime"], hist["step"], hist["value_rel_rmse"], hist["policy_cosine"])]
+    return {"trace": trace, "compile_seconds": float("nan")}
+
+
+def reached(trace: list[dict], both: bool = True) -> dict | None:
     for p in trace:
-        if p["cos"] >= COS and p["rmse"] <= RMSE:
+        if p["cos"] >= COS and (p["rmse"] <= RMSE or not both):
             return p
     return None
 
 
 def bench(learner: str, repeats: int, cap: float) -> dict:
-    runner = {"gp": run_hjb, "paper": run_hjb, "mlp": run_hjb}.get(learner)
-    if runner is None:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from bench_ppo_hook import run_ppo, run_sb3  # noqa: F401  (added with the PPO baseline)
-
-        runner = {"ppo": run_ppo, "sb3": run_sb3}[learner]
+    runner = {"gp": run_hjb, "paper": run_hjb, "mlp": run_hjb, "ppo": run_ppo, "sb3": run_ppo}[learner]
     runs = []
     for seed in range(repeats):
         r = runner(learner, seed, cap)
-        hit = reached(r["trace"])
-        runs.append({**r, "hit": hit})
-        print(f"  {learner} seed {seed}: " + (f"reached in {hit['seconds']:.1f} s, {hit['env_steps']:,} steps"
-                                               if hit else "not reached (best cos "
-                                               f"{max(p['cos'] for p in r['trace']):.3f})"), flush=True)
-        if hit is None:
-            break
-    hits = [r["hit"] for r in runs if r["hit"]]
-    out = {"learner": learner, "runs": len(runs), "compile_seconds": float(np.median([r["compile_seconds"]
-                                                                                      for r in runs]))}
-    if len(hits) == len(runs):
-        out.update(reached=True, seconds=float(np.median([h["seconds"] for h in hits])),
-                   env_steps=int(np.median([h["env_steps"] for h in hits])),
-                   rmse=float(np.median([h["rmse"] for h in hits])), cos=float(np.median([h["cos"] for h in hits])))
-    else:
-        last = runs[-1]["trace"][-1]
-        best = max(runs[-1]["trace"], key=lambda p: p["cos"])
-        out.update(reached=False, seconds=last["seconds"], env_steps=last["env_steps"], rmse=best["rmse"],
-                   cos=best["cos"])
+        r["hit"], r["hit_cos"] = reached(r["trace"]), reached(r["trace"], both=False)
+        runs.append(r)
+        best = max(r["trace"], key=lambda p: p["cos"])
+        print(f"  {learner} seed {seed}: cos 0.95 " + (f"at {r['hit_cos']['seconds']:.1f} s" if r["hit_cos"]
+                                                     else "not reached")
+              + "; both targets " + (f"at {r['hit']['seconds']:.1f} s, {r['hit']['env_steps']:,} steps"
+                                     if r["hit"] else f"not reached (best cos {best['cos']:.3f}, rmse "
+                                     f"{best['rmse']:.3f})"), flush=True)
+        if r["hit_cos"] is None:
+            break  # a learner that misses the target is not repeated
+
+    def med(hits, k):
+        return float(np.median([h[k] for h in hits]))
+
+    out = {"learner": learner, "runs": len(runs),
+           "compile_seconds": float(np.median([r["compile_seconds"] for r in runs]))}
+    for tag, key in (("", "hit"), ("cos_", "hit_cos")):
+        hits = [r[key] for r in runs if r[key]]
+        if len(hits) == len(runs):
+            out.update({f"{tag}reached": True, f"{tag}seconds": med(hits, "seconds"),
+                        f"{tag}env_steps": int(med(hits, "env_steps")), f"{tag}rmse": med(hits, "rmse"),
+                        f"{tag}cos": med(hits, "cos")})
+        else:
+            last = runs[-1]["trace"][-1]
+            best = max(runs[-1]["trace"], key=lambda p: p["cos"])
+            out.update({f"{tag}reached": False, f"{tag}seconds": last["seconds"],
+                        f"{tag}env_steps": last["env_steps"], f"{tag}rmse": best["rmse"], f"{tag}cos": best["cos"]})
     return out
 
 
 def table(results: list[dict], cap: float) -> str:
-    gp = next((r for r in results if r["learner"] == "gp" and r["reached"]), None)
-    lines = ["| learner | reached cos>=0.95 & rmse<=0.05 | time s (median) | env steps | V rel. RMSE | "
-             "cosine | compile s | runs | GP speedup |", "|---|---|---|---|---|---|---|---|---|"]
+    gp = next((r for r in results if r["learner"] == "gp"), None)
+    lines = ["| learner | time to cos 0.95 (s) | env steps | time to cos 0.95 & rmse 0.05 (s) | V rel. RMSE | "
+             "cosine | compile s | runs | GP speedup (cos 0.95) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        ratio = (f"{r['seconds'] / gp['seconds']:.1f}x" if gp and r["reached"] and r is not gp
-                 else (f">{r['seconds'] / gp['seconds']:.1f}x" if gp and not r["reached"] else "-"))
-        lines.append(f"| {r['learner']} | {'yes' if r['reached'] else f'no (cap {cap:.0f} s)'} | "
-                     f"{r['seconds']:.1f} | {r['env_steps']:,} | {r['rmse']:.3f} | {r['cos']:.3f} | "
+        tc = f"{r['cos_seconds']:.1f}" if r["cos_reached"] else f"not reached ({r['cos_seconds']:.0f} s)"
+        tb = f"{r['seconds']:.1f}" if r["reached"] else "not reached"
+        if gp and gp["cos_reached"] and r is not gp:
+            ratio = (f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
+                     else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x")
+        else:
+            ratio = "-"
+        lines.append(f"| {r['learner']} | {tc} | {r['cos_env_steps']:,} | {tb} | {r['rmse']:.3f} | {r['cos']:.3f} | "
                      f"{r['compile_seconds']:.1f} | {r['runs']} | {ratio} |")
     return "\n".join(lines)
 
