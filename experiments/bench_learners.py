@@ -14,7 +14,9 @@ is reported as "not reached" with its best figures from one capped run.
 
 Learners:
 - ``gp``: HJB-GP, default trainer (one maximal-subsolution epoch: a single
-  point on the curve, so its time is the whole training run);
+  point on the curve, so its time is the whole training run). Its budget is the
+  smallest of 5k, 10k, 20k and 40k transitions whose seed-0 run reaches both
+  targets; the repeats use that budget (likewise ``mlp``);
 - ``paper``: HJB-GP with the paper's protocol (Adam on Eq. (6));
 - ``mlp``: HJB-MLP, its default trainer;
 - ``ppo``: brax PPO (``trainer=ppo``) through the brax face of the element env;
@@ -52,9 +54,12 @@ def _cfg(learner: str, seed: int):
     cfg.trainer = C.from_dict(C.TrainerConfig, t, "trainer.")
     if learner == "mlp":
         cfg.model.type = "mlp"
-    if learner in ("ppo", "sb3"):
+    if learner == "ppo":
         cfg.model.type = "ppo"
-        cfg.trainer.ppo.num_evals = 25 if learner == "ppo" else 10  # the resolution of its trace
+        cfg.trainer.ppo.num_evals = 25  # the resolution of its trace
+    if learner == "sb3":  # SB3 steps one jitted env call at a time (~2k steps/s): a shorter budget
+        cfg.model.type = "ppo"
+        cfg.trainer.ppo.num_timesteps, cfg.trainer.ppo.num_evals = 60_000, 6
     return C.validate(cfg)
 
 
@@ -80,8 +85,11 @@ def _evaluator(cfg):
     return lambda model: tuple(float(v) for v in ev(model))
 
 
-def run_hjb(learner: str, seed: int, cap: float) -> dict:
-    """One run of an HJB learner with the evaluation hook; returns its trace and times."""
+def run_hjb(learner: str, seed: int, cap: float, n_envs: int | None = None) -> dict:
+    """One run of an HJB learner with the evaluation hook; returns its trace and times.
+
+    ``n_envs`` overrides the trainer's episodes per epoch (the budget of the one-shot trainers).
+    """
     import jax.numpy as jnp
 
     from hjb_jax import config as C
@@ -89,6 +97,8 @@ def run_hjb(learner: str, seed: int, cap: float) -> dict:
     from hjb_jax.updates import Task
 
     cfg = _cfg(learner, seed)
+    if n_envs is not None:
+        cfg.trainer.n_envs = n_envs
     env = C.build_env(cfg)
     model = C.build_model(cfg)
     ev = _evaluator(cfg)
@@ -141,38 +151,78 @@ def reached(trace: list[dict], both: bool = True) -> dict | None:
     return None
 
 
-def bench(learner: str, repeats: int, cap: float) -> dict:
-    runner = {"gp": run_hjb, "paper": run_hjb, "mlp": run_hjb, "ppo": run_ppo, "sb3": run_ppo}[learner]
+# Budgets (episodes of 50 steps) tried in turn for the one-shot trainers: 5k, 10k, 20k, 40k transitions.
+BUDGETS = (100, 200, 400, 800)
+
+
+def one_shot_budgets(learner: str, cap: float) -> dict[str, tuple[int, dict]]:
+    """For ``cos`` and ``both``: the smallest budget whose seed-0 run reaches that target
+    (else the largest), with that run."""
+    found: dict[str, tuple[int, dict]] = {}
+    for n in BUDGETS:
+        r = run_hjb(learner, 0, cap, n_envs=n)
+        p = r["trace"][-1]
+        print(f"  {learner} budget {n * 50:,} transitions: rmse {p['rmse']:.3f}, cos {p['cos']:.3f}, "
+              f"{p['seconds']:.1f} s", flush=True)
+        if "cos" not in found and reached(r["trace"], both=False):
+            found["cos"] = (n, r)
+        if reached(r["trace"]):
+            found["both"] = (n, r)
+            break
+    last = (n, r)
+    return {"cos": found.get("cos", last), "both": found.get("both", last)}
+
+
+def _summary(runs: list[dict], key: str, tag: str) -> dict:
+    hits = [r[key] for r in runs if r[key]]
+    if len(hits) == len(runs):
+        return {f"{tag}reached": True, **{f"{tag}{k}": float(np.median([h[k] for h in hits]))
+                                          for k in ("seconds", "rmse", "cos")},
+                f"{tag}env_steps": int(np.median([h["env_steps"] for h in hits]))}
+    last = runs[-1]["trace"][-1]
+    best = max(runs[-1]["trace"], key=lambda p: p["cos"])
+    return {f"{tag}reached": False, f"{tag}seconds": last["seconds"], f"{tag}env_steps": last["env_steps"],
+            f"{tag}rmse": best["rmse"], f"{tag}cos": best["cos"]}
+
+
+def _repeat(runner, learner: str, repeats: int, cap: float, first: dict | None, label: str) -> list[dict]:
     runs = []
     for seed in range(repeats):
-        r = runner(learner, seed, cap)
+        r = first if (seed == 0 and first is not None) else runner(learner, seed, cap)
         r["hit"], r["hit_cos"] = reached(r["trace"]), reached(r["trace"], both=False)
         runs.append(r)
         best = max(r["trace"], key=lambda p: p["cos"])
-        print(f"  {learner} seed {seed}: cos 0.95 " + (f"at {r['hit_cos']['seconds']:.1f} s" if r["hit_cos"]
-                                                     else "not reached")
+        print(f"  {learner}{label} seed {seed}: cos 0.95 " + (f"at {r['hit_cos']['seconds']:.1f} s"
+                                                            if r["hit_cos"] else "not reached")
               + "; both targets " + (f"at {r['hit']['seconds']:.1f} s, {r['hit']['env_steps']:,} steps"
                                      if r["hit"] else f"not reached (best cos {best['cos']:.3f}, rmse "
                                      f"{best['rmse']:.3f})"), flush=True)
         if r["hit_cos"] is None:
             break  # a learner that misses the target is not repeated
+    return runs
 
-    def med(hits, k):
-        return float(np.median([h[k] for h in hits]))
 
-    out = {"learner": learner, "runs": len(runs),
-           "compile_seconds": float(np.median([r["compile_seconds"] for r in runs]))}
-    for tag, key in (("", "hit"), ("cos_", "hit_cos")):
-        hits = [r[key] for r in runs if r[key]]
-        if len(hits) == len(runs):
-            out.update({f"{tag}reached": True, f"{tag}seconds": med(hits, "seconds"),
-                        f"{tag}env_steps": int(med(hits, "env_steps")), f"{tag}rmse": med(hits, "rmse"),
-                        f"{tag}cos": med(hits, "cos")})
-        else:
-            last = runs[-1]["trace"][-1]
-            best = max(runs[-1]["trace"], key=lambda p: p["cos"])
-            out.update({f"{tag}reached": False, f"{tag}seconds": last["seconds"],
-                        f"{tag}env_steps": last["env_steps"], f"{tag}rmse": best["rmse"], f"{tag}cos": best["cos"]})
+def bench(learner: str, repeats: int, cap: float) -> dict:
+    out: dict = {"learner": learner}
+    if learner in ("gp", "mlp"):
+        b = one_shot_budgets(learner, cap)
+        for tag, key, what in (("", "hit", "both"), ("cos_", "hit_cos", "cos")):
+            n, first = b[what]
+            runs = (_repeat(lambda lr, seed, cap, n=n: run_hjb(lr, seed, cap, n_envs=n), learner, repeats, cap,
+                            first, f" ({n * 50:,} transitions)")
+                    if what == "both" or b["cos"][0] != b["both"][0] else out["_runs"])
+            out["_runs"] = runs
+            out.update(_summary(runs, key, tag))
+            out[f"{tag}budget_transitions"] = n * 50
+    else:
+        runner = {"paper": run_hjb, "ppo": run_ppo, "sb3": run_ppo}[learner]
+        runs = _repeat(runner, learner, repeats, cap, None, "")
+        out["_runs"] = runs
+        out.update(_summary(runs, "hit_cos", "cos_"))
+        out.update(_summary(runs, "hit", ""))
+    runs = out.pop("_runs")
+    out["runs"] = len(runs)
+    out["compile_seconds"] = float(np.median([r["compile_seconds"] for r in runs]))
     return out
 
 
