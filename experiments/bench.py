@@ -64,17 +64,23 @@ def scripts(quick: bool) -> dict[str, list[str]]:
     q = quick
     return {
         "learners": ["bench_learners.py", "--learners", learners, "--repeats", "1" if q else "5",
-                     "--cap", "20" if q else "45", "--json", str(OUT / "bench_learners.json")],
+                     "--cap", "20" if q else "30", "--json", str(OUT / "bench_learners.json")],
         "env": ["bench_env.py", "--json", str(OUT / "bench_env.json")] + (["--quick"] if q else []),
         "qcqp": ["bench_qcqp.py", "--out", str(OUT / "bench_qcqp.json")]
         + (["--n", "2000", "--n-piqp", "100", "--repeats", "2", "--piqp-repeats", "1"] if q else []),
         "compose": ["bench_compose.py", "--out", str(OUT / "bench_compose.json")] + (["--n", "300"] if q else []),
-        "scaling": ["bench_scaling.py", "--json", str(OUT / "bench_scaling.json")]
+        "scaling": ["bench_scaling.py", "--json", str(OUT / "bench_scaling.json"), "--transitions", "3000"]
         + (["--ns", "128", "256", "--repeats", "2"] if q else []),
     }
 
 
+RAN: set[str] = set()
+
+
 def _load(name: str) -> dict | None:
+    """The JSON a script wrote in this invocation (None for a skipped or failed one)."""
+    if name not in RAN:
+        return None
     p = OUT / {"qcqp": "bench_qcqp.json", "compose": "bench_compose.json"}.get(name, f"bench_{name}.json")
     return json.loads(p.read_text()) if p.is_file() else None
 
@@ -89,22 +95,24 @@ def table(m: dict, seconds: dict) -> str:
                  "ppo": "brax PPO", "sb3": "SB3 PPO"}
 
         def t(r):
-            cos = (f"cos 0.95 in {r['cos_seconds']:.1f} s ({r['cos_env_steps']:,} steps)" if r["cos_reached"]
-                   else f"cos 0.95 not reached in {r['cos_seconds']:.0f} s (best {r['cos_cos']:.3f})")
-            both = (f"; + rmse 0.05 in {r['seconds']:.1f} s" if r["reached"]
-                    else f"; rmse 0.05 not reached (best {r['rmse']:.3f})")
-            return cos + both
+            n = r["runs"]
+            cos = (f"cos 0.95 in {r['cos_seconds']:.1f} s, {r['cos_env_steps']:,} steps ({r['cos_reached']}/{n})"
+                   if r["cos_reached"] else f"cos 0.95 not reached in {r['cos_seconds']:.0f} s")
+            both = (f"; with rmse 0.05 in {r['seconds']:.1f} s ({r['reached']}/{n})" if r["reached"]
+                    else "; rmse 0.05 not reached")
+            return cos + both + f"; final rmse {r['rmse']:.3f}, cos {r['cos']:.3f}"
 
         for k, r in res.items():
             if k == "gp":
-                L.append(f"| learner time to quality, {names[k]} (compile {r['compile_seconds']:.0f} s apart, "
-                         f"{r['runs']} runs) | {t(r)} | | | |")
+                L.append(f"| learner time to quality, {names[k]} (compile {r['compile_seconds']:.0f} s apart) | "
+                         f"{t(r)} | | | |")
                 continue
             ok = gp and gp["cos_reached"]
             ratio = ((f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
                       else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x") if ok else "n/a")
+            ratio += " (cos 0.95)"
             goal = {"ppo": "HJB-GP >= 10x faster", "sb3": "HJB-GP >= 100x faster"}.get(k, "")
-            L.append(f"| learner time to quality, {names[k]} ({r['runs']} runs) vs HJB-GP | "
+            L.append(f"| learner time to quality, {names[k]} vs HJB-GP | "
                      f"{gp['cos_seconds']:.1f} s | {t(r)} | {ratio} | {goal} |")
     env = _load("env")
     if env:
@@ -158,13 +166,15 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         r = subprocess.call([sys.executable, str(HERE / cmd[0]), *cmd[1:]], cwd=ROOT)
         seconds[name] = time.perf_counter() - t0
+        if r == 0:
+            RAN.add(name)
         if r != 0:
             print(f"[bench] {name} failed (exit {r})", flush=True)
             rc |= r
     md = table(m, seconds)
     (OUT / "bench.md").write_text(md + "\n")
     (OUT / "bench.json").write_text(json.dumps({"machine": m, "seconds": seconds,
-                                                **{k: _load(k) for k in scripts(False)}}, indent=2))
+                                                **{k: _load(k) for k in scripts(False)}}, indent=2, default=str))
     if a.readme:
         readme = ROOT / "README.md"
         text = readme.read_text()

@@ -1,6 +1,6 @@
 """Environment throughput: the vmapped element env against gymnasium's vector env.
 
-    python experiments/bench_env.py [--n-envs 4096] [--steps 1000] [--gym-envs 16] [--gym-steps 500] [--quick]
+    python experiments/bench_env.py [--n-envs 4096] [--steps 200] [--gym-envs 16] [--gym-steps 500] [--quick]
 
 Both sides run the same task, the static 4x2 rectangle as an RL env
 (``hjb_jax.baselines.task.env_step``: reward ``-dt C``, contact and leaving the
@@ -96,7 +96,7 @@ def gym_rate(n_envs: int, steps: int, repeats: int = 5) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-envs", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--gym-envs", type=int, default=16)
     ap.add_argument("--gym-steps", type=int, default=500)
     ap.add_argument("--quick", action="store_true")

@@ -15,10 +15,10 @@ is reported as "not reached" with its best figures from one capped run.
 Learners:
 - ``gp``: HJB-GP, default trainer (one maximal-subsolution epoch: a single
   point on the curve, so its time is the whole training run). Its budget is the
-  smallest of 5k, 10k, 20k and 40k transitions whose seed-0 run reaches both
-  targets; the repeats use that budget (likewise ``mlp``);
+  smallest of 10k, 20k and 40k transitions whose seed-0 run reaches each target
+  (cosine alone; both), and the repeats run at that budget;
 - ``paper``: HJB-GP with the paper's protocol (Adam on Eq. (6));
-- ``mlp``: HJB-MLP, its default trainer;
+- ``mlp``: HJB-MLP, its default trainer at its default budget;
 - ``ppo``: brax PPO (``trainer=ppo``) through the brax face of the element env;
 - ``sb3``: Stable-Baselines3 PPO, when the ``[sb3]`` extra is installed.
 """
@@ -59,7 +59,7 @@ def _cfg(learner: str, seed: int):
         cfg.trainer.ppo.num_evals = 25  # the resolution of its trace
     if learner == "sb3":  # SB3 steps one jitted env call at a time (~2k steps/s): a shorter budget
         cfg.model.type = "ppo"
-        cfg.trainer.ppo.num_timesteps, cfg.trainer.ppo.num_evals = 60_000, 6
+        cfg.trainer.ppo.num_timesteps, cfg.trainer.ppo.num_evals = 40_000, 4
     return C.validate(cfg)
 
 
@@ -151,8 +151,8 @@ def reached(trace: list[dict], both: bool = True) -> dict | None:
     return None
 
 
-# Budgets (episodes of 50 steps) tried in turn for the one-shot trainers: 5k, 10k, 20k, 40k transitions.
-BUDGETS = (100, 200, 400, 800)
+# Budgets (episodes of 50 steps) tried in turn for the one-shot GP trainer: 10k, 20k, 40k transitions.
+BUDGETS = (200, 400, 800)
 
 
 def one_shot_budgets(learner: str, cap: float) -> dict[str, tuple[int, dict]]:
@@ -174,15 +174,18 @@ def one_shot_budgets(learner: str, cap: float) -> dict[str, tuple[int, dict]]:
 
 
 def _summary(runs: list[dict], key: str, tag: str) -> dict:
+    """Medians over the runs: the time and steps over those that reached the target, the
+    final V rel. RMSE and cosine over all; ``reached`` = the count that reached it."""
     hits = [r[key] for r in runs if r[key]]
-    if len(hits) == len(runs):
-        return {f"{tag}reached": True, **{f"{tag}{k}": float(np.median([h[k] for h in hits]))
-                                          for k in ("seconds", "rmse", "cos")},
-                f"{tag}env_steps": int(np.median([h["env_steps"] for h in hits]))}
-    last = runs[-1]["trace"][-1]
-    best = max(runs[-1]["trace"], key=lambda p: p["cos"])
-    return {f"{tag}reached": False, f"{tag}seconds": last["seconds"], f"{tag}env_steps": last["env_steps"],
-            f"{tag}rmse": best["rmse"], f"{tag}cos": best["cos"]}
+    finals = [r["trace"][-1] for r in runs]
+    out = {f"{tag}reached": len(hits), f"{tag}rmse": float(np.median([p["rmse"] for p in finals])),
+           f"{tag}cos": float(np.median([p["cos"] for p in finals]))}
+    if hits:
+        out.update({f"{tag}seconds": float(np.median([h["seconds"] for h in hits])),
+                    f"{tag}env_steps": int(np.median([h["env_steps"] for h in hits]))})
+    else:
+        out.update({f"{tag}seconds": finals[-1]["seconds"], f"{tag}env_steps": finals[-1]["env_steps"]})
+    return out
 
 
 def _repeat(runner, learner: str, repeats: int, cap: float, first: dict | None, label: str) -> list[dict]:
@@ -197,14 +200,14 @@ def _repeat(runner, learner: str, repeats: int, cap: float, first: dict | None, 
               + "; both targets " + (f"at {r['hit']['seconds']:.1f} s, {r['hit']['env_steps']:,} steps"
                                      if r["hit"] else f"not reached (best cos {best['cos']:.3f}, rmse "
                                      f"{best['rmse']:.3f})"), flush=True)
-        if r["hit_cos"] is None:
-            break  # a learner that misses the target is not repeated
+        if r["hit_cos"] is None and seed == 0:
+            break  # a learner that misses the cosine target on its first run is not repeated
     return runs
 
 
 def bench(learner: str, repeats: int, cap: float) -> dict:
     out: dict = {"learner": learner}
-    if learner in ("gp", "mlp"):
+    if learner == "gp":
         b = one_shot_budgets(learner, cap)
         for tag, key, what in (("", "hit", "both"), ("cos_", "hit_cos", "cos")):
             n, first = b[what]
@@ -215,7 +218,7 @@ def bench(learner: str, repeats: int, cap: float) -> dict:
             out.update(_summary(runs, key, tag))
             out[f"{tag}budget_transitions"] = n * 50
     else:
-        runner = {"paper": run_hjb, "ppo": run_ppo, "sb3": run_ppo}[learner]
+        runner = {"paper": run_hjb, "mlp": run_hjb, "ppo": run_ppo, "sb3": run_ppo}[learner]
         runs = _repeat(runner, learner, repeats, cap, None, "")
         out["_runs"] = runs
         out.update(_summary(runs, "hit_cos", "cos_"))
@@ -228,18 +231,18 @@ def bench(learner: str, repeats: int, cap: float) -> dict:
 
 def table(results: list[dict], cap: float) -> str:
     gp = next((r for r in results if r["learner"] == "gp"), None)
-    lines = ["| learner | time to cos 0.95 (s) | env steps | time to cos 0.95 & rmse 0.05 (s) | V rel. RMSE | "
-             "cosine | compile s | runs | GP speedup (cos 0.95) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| learner | runs | time to cos 0.95 (s) | env steps | time to cos 0.95 & rmse 0.05 (s) | "
+             "final V rel. RMSE | final cosine | compile s | GP speedup (cos 0.95) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        tc = f"{r['cos_seconds']:.1f}" if r["cos_reached"] else f"not reached ({r['cos_seconds']:.0f} s)"
-        tb = f"{r['seconds']:.1f}" if r["reached"] else "not reached"
-        if gp and gp["cos_reached"] and r is not gp:
-            ratio = (f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
-                     else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x")
-        else:
-            ratio = "-"
-        lines.append(f"| {r['learner']} | {tc} | {r['cos_env_steps']:,} | {tb} | {r['rmse']:.3f} | {r['cos']:.3f} | "
-                     f"{r['compile_seconds']:.1f} | {r['runs']} | {ratio} |")
+        n = r["runs"]
+        tc = (f"{r['cos_seconds']:.1f} ({r['cos_reached']}/{n} reached)" if r["cos_reached"]
+              else f"not reached in {r['cos_seconds']:.0f}")
+        tb = f"{r['seconds']:.1f} ({r['reached']}/{n} reached)" if r["reached"] else "not reached"
+        ratio = (f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if gp and gp["cos_reached"] and r is not gp
+                 and r["cos_reached"] else "-")
+        lines.append(f"| {r['learner']} | {n} | {tc} | {r['cos_env_steps']:,} | {tb} | {r['rmse']:.3f} | "
+                     f"{r['cos']:.3f} | {r['compile_seconds']:.1f} | {ratio} |")
     return "\n".join(lines)
 
 
