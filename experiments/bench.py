@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -37,18 +35,15 @@ ROOT = HERE.parent
 
 
 def machine() -> dict:
+    """CPU, cores, jax and device (the CPU name as ``bench_qcqp.machine`` reads it)."""
     import jax
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
-            "device": str(jax.devices()[0].device_kind), "python": platform.python_version()}
+    sys.path.insert(0, str(HERE))
+    from bench_qcqp import machine as qcqp_machine
+
+    m = qcqp_machine()
+    return {"cpu": m["cpu"], "cores": m["cores"], "jax": jax.__version__,
+            "device": str(jax.devices()[0].device_kind), "python": m["python"]}
 
 
 def _has_sb3() -> bool:
