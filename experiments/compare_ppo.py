@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -153,17 +152,13 @@ def compose(controller: str, out: Path, goal: Path, car: Path, episodes: int, se
 
 
 def hardware() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     import jax
 
-    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}"
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_qcqp import machine
+
+    m = machine()
+    return f"{m['cpu']}, {m['cores']} cores, jax {jax.__version__} on {jax.devices()[0].platform}"
 
 
 def _f(v, fmt=".3f"):

@@ -189,6 +189,19 @@ def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e
     return mu_u, jnp.sqrt(jnp.mean(r**2))
 
 
+def subsolution_fit(model, tr, task: Task, reg: float, qp_iters: int, actor_iters: int, n_positivity: int,
+                    max_contacts: int):
+    """Critic by the maximal-subsolution QP, then actor by LM: ``(model, info)`` with the QP diagnostics."""
+    mu_v, res = critic_qp(model, tr, task, reg, qp_iters, n_positivity, max_contacts)
+    model = model.with_heads(critic_head=mu_v)
+    mu_u, r_rms = actor_lm(model, tr, task, actor_iters)
+    model = model.with_heads(actor_head=mu_u)
+    info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
+            "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
+            "qp_iterations": res.iterations}
+    return model, info
+
+
 def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 50, actor_iters: int = 8,
                         n_positivity: int = 2000, max_contacts: int = 2000) -> UpdateRule:
     """GP default rule: critic by the maximal-subsolution QP, actor by LM on Eq. (6)."""
@@ -200,13 +213,7 @@ def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 50, actor_iters: int 
         return ()
 
     def update(model, state, tr, task, epoch):
-        mu_v, res = critic_qp(model, tr, task, reg, qp_iters, n_positivity, max_contacts)
-        model = model.with_heads(critic_head=mu_v)
-        mu_u, r_rms = actor_lm(model, tr, task, actor_iters)
-        model = model.with_heads(actor_head=mu_u)
-        info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
-                "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
-                "qp_iterations": res.iterations}
+        model, info = subsolution_fit(model, tr, task, reg, qp_iters, actor_iters, n_positivity, max_contacts)
         return model, state, info
 
     return UpdateRule(init, update)
@@ -240,10 +247,8 @@ def subsolution_distill(aux: GPModel, reg: float = 1e-3, qp_iters: int = 50, act
         return ()
 
     def update(model, state, tr, task, epoch):
-        mu_v, res = critic_qp(aux, tr, task, reg, qp_iters, n_positivity, max_contacts)
-        teacher = aux.with_heads(critic_head=mu_v)
-        mu_u, r_rms = actor_lm(teacher, tr, task, actor_iters)
-        teacher = teacher.with_heads(actor_head=mu_u)
+        teacher, qp_info = subsolution_fit(aux, tr, task, reg, qp_iters, actor_iters, n_positivity,
+                                           max_contacts)
         X = tr.x
         Vt, Gt, Ut = teacher.value(X), teacher.grad_value(X), teacher.policy(X)
         sv = jnp.mean(Vt**2) + 1e-12
@@ -268,10 +273,8 @@ def subsolution_distill(aux: GPModel, reg: float = 1e-3, qp_iters: int = 50, act
 
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), epoch), fit_steps)
         (params, _), (loss, lv, lg, lu) = jax.lax.scan(step, (params, tx.init(params)), keys)
-        info = {"loss": loss[-1], "fit_value": lv[-1], "fit_grad": lg[-1], "fit_policy": lu[-1],
-                "teacher_residual": r_rms, "qp_gap": res.gap, "qp_primal": res.primal_residual,
-                "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
-                "qp_iterations": res.iterations}
+        info = {**qp_info, "teacher_loss": qp_info["loss"], "loss": loss[-1], "fit_value": lv[-1],
+                "fit_grad": lg[-1], "fit_policy": lu[-1]}
         return eqx.combine(params, static), state, info
 
     return UpdateRule(init, update)
