@@ -6,7 +6,10 @@ with ``P`` symmetric positive definite (n, n), ``A`` (M, n), ``b`` (M,). It is t
 engine of the maximal-subsolution critic fit (``hjb_jax.updates``): n is the
 number of GP base points (hundreds), M the number of sampled transitions (tens of
 thousands), so each iteration is dominated by forming ``A^T W A`` (M n^2 flops)
-and one Cholesky factorisation (n^3 / 3).
+and one Cholesky factorisation (n^3 / 3). Products with ``A^T`` are written
+``y @ A``: XLA's CPU backend runs ``A.T @ y`` as a strided GEMV about 9x slower
+(measured 112 ms against 12 ms at M = 44,000, n = 529, float64), which made up
+half of each iteration.
 
 Algorithm: Mehrotra predictor-corrector on the slack form ``A z + s = b``,
 ``s, y >= 0``, with an iteration budget under ``lax.while_loop`` (early exit at tolerance) (one trace,
@@ -75,7 +78,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
     eye = jnp.eye(n, dtype=dt)
 
     def newton(z, s, y, rc):
-        rd = P @ z + c + A.T @ y
+        rd = P @ z + c + y @ A
         rp = A @ z + s - b
         w = y / s
         H = P + (A.T * w) @ A
@@ -83,7 +86,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         L = jnp.linalg.cholesky(H)
 
         def solve(rc):
-            rhs = -rd - A.T @ (w * rp - rc / s)
+            rhs = -rd - (w * rp - rc / s) @ A
             dz = jax.scipy.linalg.cho_solve((L, True), rhs)
             ds = -rp - A @ dz
             dy = -(rc + y * ds) / s
@@ -108,7 +111,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
 
     def small(z, s, y):
         pres = jnp.max(jnp.abs(A @ z + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
-        aty = A.T @ y
+        aty = y @ A
         dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
         return (pres < tol) & (dres < tol) & (jnp.dot(s, y) / max(M, 1) < 0.1 * tol)
 
@@ -122,7 +125,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
 
     n_it, z, s, y = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y))
     pres = jnp.max(jnp.maximum(A @ z - b, 0.0), initial=0.0)
-    aty = A.T @ y
+    aty = y @ A
     dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
     gap = jnp.dot(s, y) / max(M, 1)
     ok = ((pres <= tol * (1 + jnp.max(jnp.abs(b), initial=0.0)))

@@ -181,7 +181,7 @@ def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e
         Jr = (J[:, :, None] * g[:, None, :]).reshape(N, 2 * n)
         H = Jr.T @ Jr
         lam = damping * jnp.trace(H) / (2 * n)
-        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), Jr.T @ r)
+        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), r @ Jr)
         return mu_u - step.reshape(n, 2)
 
     mu_u = jax.lax.fori_loop(0, iters, body, model.actor_head)
