@@ -63,7 +63,9 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         P: (n, n) SPD Hessian.  c: (n,) linear term.
         A: (M, n) constraint rows (scale them to unit norm for conditioning).
         b: (M,) right-hand sides.
-        iters: fixed number of predictor-corrector iterations.
+        iters: most predictor-corrector iterations (the loop stops early once the primal
+            residual is below ``tol``, the mean gap below ``0.1 tol`` and the dual residual
+            below ``1e2 tol``).
         tol: convergence tolerance, relative to ``1 + |b|_inf`` / ``1 + |c|_inf``.
         reg: diagonal regularisation of the Newton matrix, relative to its trace.
             Keep it tiny in float64: 1e-5 stalled the dual residual at 1e-3 on the
@@ -113,7 +115,11 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         pres = jnp.max(jnp.abs(A @ z + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
         aty = y @ A
         dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
-        return (pres < tol) & (dres < tol) & (jnp.dot(s, y) / max(M, 1) < 0.1 * tol)
+        # Stop once primal feasible with the gap closed. The dual residual need only be within
+        # the ``converged`` bound (1e2 tol): on hard data it stalls near 3e-5 while the gap
+        # keeps shrinking, and the 28 further iterations that a 1e-5 target cost on one seed
+        # changed V by nothing (V rel. RMSE 0.0620 at 22 and at 50 iterations).
+        return (pres < tol) & (dres < 1e2 * tol) & (jnp.dot(s, y) / max(M, 1) < 0.1 * tol)
 
     def cond(carry):
         k, z, s, y = carry
