@@ -23,7 +23,6 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -76,17 +75,6 @@ def save_train_state(run_dir, state, *, config: dict, seconds: float = 0.0) -> P
     return root / name
 
 
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            if f"{prefix}{k}" in _NEUTRAL:
-                continue
-            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
-        return out
-    return [] if a == b else [f"{prefix[:-1]} ({a!r} in the checkpoint, {b!r} now)"]
-
-
 def latest_meta(run_dir) -> dict | None:
     """The ``latest.json`` of ``run_dir`` (None when there is no checkpoint)."""
     path = Path(run_dir) / "train_state" / "latest.json"
@@ -123,7 +111,10 @@ def load_train_state(run_dir, like, *, config: dict | None = None):
     if meta is None:
         raise CheckpointError(f"{root}: no checkpoint (latest.json missing)")
     if config is not None:
-        d = _diff(meta.get("config", {}), config)
+        from hjb_jax.config import diff
+
+        d = [f"{k} ({a!r} in the checkpoint, {b!r} now)"
+             for k, a, b in diff(meta.get("config", {}), config, ignore=_NEUTRAL)]
         if d:
             raise CheckpointError(f"{root}: written by a different run config: " + "; ".join(d[:3]))
     dyn, static = eqx.partition(like, eqx.is_array)

@@ -176,6 +176,22 @@ def to_dict(cfg) -> dict[str, Any]:
     return asdict(cfg)
 
 
+def diff(a: Any, b: Any, ignore: frozenset[str] | set[str] = frozenset(),
+         prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """The dotted keys where two config dicts differ, each with both values, sorted.
+
+    ``ignore`` names dotted keys (``"trainer.chunk"``) to skip. A key missing on one
+    side counts as ``None`` there.
+    """
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[tuple[str, Any, Any]] = []
+        for k in sorted(set(a) | set(b)):
+            if f"{prefix}{k}" not in ignore:
+                out += diff(a.get(k), b.get(k), ignore, f"{prefix}{k}.")
+        return out
+    return [] if a == b else [(prefix[:-1], a, b)]
+
+
 def _finite(name, v):
     try:
         fv = float(v)

@@ -208,8 +208,6 @@ BATCH_KEYS = ("width", "height", "radius", "vertices", "velocity", "polygon_seed
 
 
 def _check_batch(cfgs: list[C.TrainConfig]) -> None:
-    from hjb_jax.checkpoint import _diff
-
     if not cfgs:
         raise C.ConfigError("run_batch needs at least one config")
     ref_d = C.to_dict(cfgs[0])
@@ -219,10 +217,11 @@ def _check_batch(cfgs: list[C.TrainConfig]) -> None:
         d = C.to_dict(cfg)
         for k in BATCH_KEYS:
             d["element"].pop(k)
-        diff = _diff(ref_d, d)
-        if diff:
-            raise C.ConfigError(f"run_batch: config {i} differs from config 0 in {diff[0]}; a batch may "
-                                f"differ only in element.{{{', '.join(BATCH_KEYS)}}}")
+        found = C.diff(ref_d, d)
+        if found:
+            k, a, b = found[0]
+            raise C.ConfigError(f"run_batch: config {i} differs from config 0 in {k} ({b!r} against {a!r}); "
+                                f"a batch may differ only in element.{{{', '.join(BATCH_KEYS)}}}")
     for i, cfg in enumerate(cfgs):
         if cfg.resume:
             raise C.ConfigError(f"run_batch: config {i} has resume=true; batched runs do not checkpoint "

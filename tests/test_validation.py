@@ -268,4 +268,27 @@ def test_cli_exit_2_with_one_error_line(tmp_path, args, needle, warns):
     assert all(ln.startswith("warning: ") and "cannot outrun" in ln for ln in lines[:warns]), r.stderr
     assert lines[-1].startswith("error: ") and needle in lines[-1], r.stderr
     assert "Traceback" not in r.stderr
-    assert not (tmp_path / "x" / "primitive.json").exists()  # (Hydra has made the run dir and .hydra/)
+    assert not (tmp_path / "x").exists()  # what Hydra wrote for the refused config is removed
+
+
+def test_cli_refused_config_keeps_an_existing_run(tmp_path):
+    """A refused config run into the directory of a finished run removes nothing of it."""
+    d = tmp_path / "run"
+    save_primitive(d, gp_primitive())
+    (d / "value.png").write_bytes(b"png")
+    r = subprocess.run([sys.executable, "-m", "hjb_jax.cli.train", f"out_dir={d}", "element.width=-1"],
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 2, r.stderr
+    assert (d / "primitive.json").is_file() and (d / "value.png").is_file()
+    load_primitive(d)
+
+
+def test_config_diff_names_keys_and_values():
+    a = C.to_dict(C.TrainConfig())
+    b = C.to_dict(C.TrainConfig())
+    b["trainer"]["lr"] = 0.5
+    b["element"]["width"] = 3.0
+    b["out_dir"] = "elsewhere"
+    assert C.diff(a, a) == []
+    assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.lr", a["trainer"]["lr"], 0.5)]
+    assert ("out_dir", a["out_dir"], "elsewhere") in C.diff(a, b)

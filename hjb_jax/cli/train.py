@@ -31,13 +31,37 @@ def _sweep_out_dir(cfg_dict) -> None:
         cfg_dict["out_dir"] = hc.runtime.output_dir
 
 
+def _drop_hydra_files(out_dir) -> None:
+    """After a config that fails validation, remove what Hydra wrote for it (``.hydra/``, the
+    job log) from a run directory that holds no primitive, and the directory if that empties it."""
+    import shutil
+    from pathlib import Path
+
+    if not out_dir:
+        return
+    out = Path(out_dir)
+    if not out.is_dir() or (out / "primitive.json").exists():
+        return
+    shutil.rmtree(out / ".hydra", ignore_errors=True)
+    for log in out.glob("*.log"):
+        log.unlink(missing_ok=True)
+    try:
+        out.rmdir()
+    except OSError:  # other files live there: keep them
+        pass
+
+
 def _task(cfg_dict):
     from hjb_jax import config as C
     from hjb_jax.pipeline import run
 
     _sweep_out_dir(cfg_dict)
     cfg = C.from_dict(C.TrainConfig, cfg_dict)
-    metrics = run(cfg, cfg.out_dir, resolved=cfg_dict)
+    try:
+        metrics = run(cfg, cfg.out_dir, resolved=cfg_dict)
+    except C.ConfigError:  # raised before training: nothing of this run is worth keeping
+        _drop_hydra_files(cfg.out_dir)
+        raise
     keys = ("value_rel_rmse", "policy_cosine", "policy_rel_error", "hjb_residual", "train_seconds",
             "wall_seconds", "env_steps", "reference")
     print(json.dumps({k: metrics[k] for k in keys if k in metrics}))
