@@ -11,6 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,16 +38,28 @@ def evaluate_primitive(prim: Primitive, env_params, cfg: C.TrainConfig) -> dict:
                                  method=method)
         grid = ref.evaluation_grid(prim.shape, cfg.env.eval_radius, spacing=0.1)
         Vr, ur = fn(grid)
-        m = compare(prim.value(grid), prim.policy(grid), Vr, ur)
+        m = _grid_metrics(prim.model, grid, Vr, ur)
         out.update({k: float(v) for k, v in m.items()})
         out["reference"] = name
         out["eval_points"] = int(grid.shape[0])
     else:
         out["reference"] = "none"
-    held = envlib.flatten(envlib.rollout_explore(env_params, jax.random.PRNGKey(cfg.seed + 10_007),
-                                                 64, 64))
-    out["hjb_residual"] = float(hjb_residual(prim.model, held, prim.cost, prim.discount))
+    out["hjb_residual"] = float(_held_out_residual(prim.model, env_params, jax.random.PRNGKey(cfg.seed + 10_007),
+                                                   prim.cost, prim.discount))
     return out
+
+
+# One compiled program each (run eagerly, the evaluation compiled ~150 small programs: 9 s of a 37 s run).
+@eqx.filter_jit
+def _grid_metrics(model, grid, Vr, ur):
+    return compare(model.value(grid), model.policy(grid), Vr, ur)
+
+
+@eqx.filter_jit
+def _held_out_residual(model, env_params, key, cost, discount):
+    """The Eq. (6) residual on 64 x 64 held-out exploration transitions."""
+    held = envlib.flatten(envlib.rollout_explore(env_params, key, 64, 64))
+    return hjb_residual(model, held, cost, discount)
 
 
 class _History:
