@@ -292,3 +292,17 @@ def test_config_diff_names_keys_and_values():
     assert C.diff(a, a) == []
     assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.lr", a["trainer"]["lr"], 0.5)]
     assert ("out_dir", a["out_dir"], "elsewhere") in C.diff(a, b)
+
+
+@pytest.mark.parametrize("setting,expect_files", [("DIR", True), ("off", False)])
+def test_cli_compile_cache_dir_and_off(tmp_path, setting, expect_files):
+    d = tmp_path / "xla"
+    env = {k: v for k, v in __import__("os").environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["HJB_JAX_CACHE"] = str(d) if setting == "DIR" else setting
+    code = ("import jax, jax.numpy as jnp\nfrom hjb_jax.cli import compile_cache\nprint(compile_cache())\n"
+            "jax.jit(lambda x: jnp.sin(x) * 2)(jnp.ones(3)).block_until_ready()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                       check=False)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == (str(d) if expect_files else "None")
+    assert (d.is_dir() and any(d.iterdir())) == expect_files

@@ -16,6 +16,32 @@ def quiet_logs() -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
+CACHE_ENV = "HJB_JAX_CACHE"
+
+
+def compile_cache() -> str | None:
+    """Keep compiled XLA programs on disk, so that repeated runs and sweep jobs skip recompiling.
+
+    The directory is ``$HJB_JAX_CACHE`` (default ``~/.cache/hjb_jax/xla``; ``off`` disables
+    it), capped at 2 GiB (least recently used entries go first). A ``JAX_COMPILATION_CACHE_DIR``
+    that the user set wins. JAX keys each entry by the program, the compiler flags, the
+    device and the jax version, so a stale entry is never used. Returns the directory in use.
+    """
+    import os
+
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    d = os.environ.get(CACHE_ENV, os.path.join(os.path.expanduser("~"), ".cache", "hjb_jax", "xla"))
+    if d.strip().lower() in ("", "0", "off", "none", "false"):
+        return None
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_compilation_cache_max_size", 2 << 30)
+    return d
+
+
 def run_cli(fn):
     """Run ``fn()``; turn config and input errors into one line on stderr and exit code 2.
 
@@ -28,6 +54,7 @@ def run_cli(fn):
     from hjb_jax.primitive import PrimitiveLoadError
 
     quiet_logs()
+    compile_cache()
     # Warnings (odd but legal input, e.g. element speed >= u_max) as one line each,
     # "warning: ...", like the error lines, instead of Python's file:line + source pair.
     import warnings
