@@ -192,7 +192,8 @@ def diff(a: Any, b: Any, ignore: frozenset[str] | set[str] = frozenset(),
     return [] if a == b else [(prefix[:-1], a, b)]
 
 
-def _finite(name, v):
+def check_finite(name, v):
+    """``float(v)``, or ``ConfigError`` naming ``name`` when it is not a finite number."""
     try:
         fv = float(v)
     except (TypeError, ValueError):
@@ -202,17 +203,20 @@ def _finite(name, v):
     return fv
 
 
-def _positive(name, v):
-    if _finite(name, v) <= 0:
+def check_positive(name, v):
+    """``ConfigError`` naming ``name`` unless ``v`` is a finite number > 0."""
+    if check_finite(name, v) <= 0:
         raise ConfigError(f"{name} must be > 0 (got {v})")
 
 
-def _nonneg(name, v):
-    if _finite(name, v) < 0:
+def check_nonneg(name, v):
+    """``ConfigError`` naming ``name`` unless ``v`` is a finite number >= 0."""
+    if check_finite(name, v) < 0:
         raise ConfigError(f"{name} must be >= 0 (got {v})")
 
 
-def _int_at_least(name, v, lo):
+def check_int_at_least(name, v, lo):
+    """``ConfigError`` naming ``name`` unless ``v`` is an integer (not a bool) >= ``lo``."""
     if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
         raise ConfigError(f"{name} must be an integer >= {lo} (got {v!r})")
 
@@ -245,13 +249,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"element.kind must be rectangle, circle, polygon or random_polygon "
                           f"(got {e.kind!r})")
     if e.kind == "rectangle":
-        _positive("element.width", e.width)
-        _positive("element.height", e.height)
+        check_positive("element.width", e.width)
+        check_positive("element.height", e.height)
     if e.kind == "circle":
-        _positive("element.radius", e.radius)
+        check_positive("element.radius", e.radius)
     if e.kind == "random_polygon":
-        _int_at_least("element.n_vertices", e.n_vertices, 3)
-        _positive("element.radius", e.radius)
+        check_int_at_least("element.n_vertices", e.n_vertices, 3)
+        check_positive("element.radius", e.radius)
     if e.role not in ("goal", "obstacle", "element"):
         raise ConfigError(f"element.role must be goal, obstacle or element (got {e.role!r})")
     if e.kind == "polygon":  # < 3 vertices, shape (K, 2), zero area, self-intersection
@@ -263,25 +267,25 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if vel is None or vel.shape != (2,):
         raise ConfigError(f"element.velocity must be [vx, vy] (got {e.velocity!r})")
     for i, v in enumerate(vel):
-        _finite(f"element.velocity[{i}]", v)
-    _nonneg("cost.q", cfg.cost.q)
-    _positive("cost.r", cfg.cost.r)
+        check_finite(f"element.velocity[{i}]", v)
+    check_nonneg("cost.q", cfg.cost.q)
+    check_positive("cost.r", cfg.cost.r)
     if float(cfg.cost.q) == 0.0:
         warnings.warn("cost.q = 0 is the degenerate published cost: V = 0 is optimal "
                       "(MATH.md section 1)", stacklevel=2)
-    _nonneg("discount", cfg.discount)
-    _positive("u_max", cfg.u_max)
+    check_nonneg("discount", cfg.discount)
+    check_positive("u_max", cfg.u_max)
     ev = cfg.env
-    _positive("env.dt", ev.dt)
-    _int_at_least("env.max_steps", ev.max_steps, 1)
-    _positive("env.domain_radius", ev.domain_radius)
-    _positive("env.eval_radius", ev.eval_radius)
+    check_positive("env.dt", ev.dt)
+    check_int_at_least("env.max_steps", ev.max_steps, 1)
+    check_positive("env.domain_radius", ev.domain_radius)
+    check_positive("env.eval_radius", ev.eval_radius)
     if ev.eval_radius > ev.domain_radius:
         raise ConfigError(f"env.eval_radius must be <= env.domain_radius ({ev.domain_radius}) "
                           f"(got {ev.eval_radius})")
-    _positive("env.explore_u_max", ev.explore_u_max)
-    _nonneg("env.near_band", ev.near_band)
-    if not 0.0 <= _finite("env.near_fraction", ev.near_fraction) <= 1.0:
+    check_positive("env.explore_u_max", ev.explore_u_max)
+    check_nonneg("env.near_band", ev.near_band)
+    if not 0.0 <= check_finite("env.near_fraction", ev.near_fraction) <= 1.0:
         raise ConfigError(f"env.near_fraction must be in [0, 1] (got {ev.near_fraction})")
     speed = float(np.linalg.norm(vel))
     if speed >= cfg.u_max:
@@ -295,12 +299,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     m = cfg.model
     if m.type not in ("gp", "mlp", "ppo"):
         raise ConfigError(f"model.type must be gp, mlp or ppo (got {m.type!r})")
-    _positive("model.spacing", m.spacing)
-    _positive("model.lengthscale", m.lengthscale)
-    _positive("model.jitter", m.jitter)
-    _nonneg("model.base_margin", m.base_margin)
-    _int_at_least("model.width", m.width, 1)
-    _int_at_least("model.depth", m.depth, 1)
+    check_positive("model.spacing", m.spacing)
+    check_positive("model.lengthscale", m.lengthscale)
+    check_positive("model.jitter", m.jitter)
+    check_nonneg("model.base_margin", m.base_margin)
+    check_int_at_least("model.width", m.width, 1)
+    check_int_at_least("model.depth", m.depth, 1)
     t = cfg.trainer
     if t.rule not in ("maximal_subsolution", "distill", "adam", "sgd", "ppo", "sb3_ppo"):
         raise ConfigError(f"trainer.rule must be maximal_subsolution, distill, adam, sgd, ppo or sb3_ppo "
@@ -315,14 +319,14 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
     for k in ("epochs", "n_envs", "n_steps", "chunk", "qp_iters", "n_positivity", "max_contacts",
               "polish_n_envs", "polish_n_steps", "fit_steps", "fit_batch"):
-        _int_at_least(f"trainer.{k}", getattr(t, k), 1)
-    _int_at_least("trainer.actor_iters", t.actor_iters, 0)
+        check_int_at_least(f"trainer.{k}", getattr(t, k), 1)
+    check_int_at_least("trainer.actor_iters", t.actor_iters, 0)
     for k in ("lr", "lr_end"):
-        _positive(f"trainer.{k}", getattr(t, k))
+        check_positive(f"trainer.{k}", getattr(t, k))
     for k in ("ridge", "w_grad", "w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity",
               "push_start", "push_end"):
-        _nonneg(f"trainer.{k}", getattr(t, k))
-    _int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
+        check_nonneg(f"trainer.{k}", getattr(t, k))
+    check_int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
     return cfg
@@ -332,28 +336,28 @@ def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:
     """Ranges of ``trainer.ppo`` and brax's divisibility constraint."""
     for k in ("num_timesteps", "num_envs", "batch_size", "num_minibatches", "unroll_length",
               "num_updates_per_batch", "num_evals"):
-        _int_at_least(f"trainer.ppo.{k}", getattr(p, k), 1)
+        check_int_at_least(f"trainer.ppo.{k}", getattr(p, k), 1)
     for k in ("learning_rate", "reward_scaling"):
-        _positive(f"trainer.ppo.{k}", getattr(p, k))
-    _nonneg("trainer.ppo.entropy_cost", p.entropy_cost)
+        check_positive(f"trainer.ppo.{k}", getattr(p, k))
+    check_nonneg("trainer.ppo.entropy_cost", p.entropy_cost)
     for k in ("gae_lambda", "clipping_epsilon"):
-        v = _finite(f"trainer.ppo.{k}", getattr(p, k))
+        v = check_finite(f"trainer.ppo.{k}", getattr(p, k))
         if not 0.0 < v <= 1.0:
             raise ConfigError(f"trainer.ppo.{k} must be in (0, 1] (got {v})")
     if p.discounting is not None:
-        v = _finite("trainer.ppo.discounting", p.discounting)
+        v = check_finite("trainer.ppo.discounting", p.discounting)
         if not 0.0 < v <= 1.0:
             raise ConfigError(f"trainer.ppo.discounting must be in (0, 1] or null (got {v})")
     if p.exit_penalty is not None:
-        _nonneg("trainer.ppo.exit_penalty", p.exit_penalty)
+        check_nonneg("trainer.ppo.exit_penalty", p.exit_penalty)
     if p.action_bound is not None:
-        _positive("trainer.ppo.action_bound", p.action_bound)
+        check_positive("trainer.ppo.action_bound", p.action_bound)
     for k in ("policy_hidden", "value_hidden"):
         sizes = getattr(p, k)
         if not isinstance(sizes, (list, tuple)) or not sizes:
             raise ConfigError(f"trainer.ppo.{k} must be a non-empty list of layer widths (got {sizes!r})")
         for i, w in enumerate(sizes):
-            _int_at_least(f"trainer.ppo.{k}[{i}]", w, 1)
+            check_int_at_least(f"trainer.ppo.{k}[{i}]", w, 1)
     acts = ("tanh", "relu") if sb3 else ("swish", "tanh", "relu")
     if p.activation not in acts:
         raise ConfigError(f"trainer.ppo.activation must be one of {', '.join(acts)} (got {p.activation!r})")

@@ -116,14 +116,20 @@ def _diverged(e: TrainingDiverged, kept: str) -> TrainingDiverged:
     return err
 
 
+def _element(cfg: C.TrainConfig):
+    """``(shape, env_params, task)``: the element, its exploration env and what its update rule sees."""
+    shape = C.build_shape(cfg.element)
+    env_params = C.build_env(cfg, shape)
+    return shape, env_params, Task(env_params.cost, jnp.float32(cfg.discount))
+
+
 def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | None = None) -> dict:
     """Train one primitive and write ``metrics.json``, the primitive and figures to ``out_dir``."""
     t_start = time.perf_counter()
     C.validate(cfg)
     out = Path(out_dir or cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    shape = C.build_shape(cfg.element)
-    env_params = C.build_env(cfg, shape)
+    shape, env_params, task = _element(cfg)
     if cfg.trainer.rule in ("ppo", "sb3_ppo"):  # the RL baselines (MATH.md section 7)
         from hjb_jax.baselines import train_baseline
 
@@ -138,7 +144,6 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
     model = C.build_model(cfg)
     rule = C.build_rule(cfg)
-    task = Task(env_params.cost, jnp.float32(cfg.discount))
     t = cfg.trainer
     n_base = getattr(model, "n_base", None)
     if t.rule == "maximal_subsolution" and n_base and t.n_envs * t.n_steps < 20 * n_base:
@@ -266,19 +271,17 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
     outs = [Path(d) for d in (out_dirs or [c.out_dir for c in cfgs])]
     if len(outs) != len(cfgs) or len({o.resolve() for o in outs}) != len(outs):
         raise C.ConfigError(f"run_batch: need {len(cfgs)} distinct output directories (got {len(outs)})")
-    shapes = [C.build_shape(c.element) for c in cfgs]
+    shapes, envs, tasks = zip(*[_element(c) for c in cfgs])
     kinds = {(type(s).__name__, tuple(s.vertices.shape) if isinstance(s, geometry.Polygon) else ())
              for s in shapes}
     if len(kinds) != 1:
         raise C.ConfigError(f"run_batch: every element must have the same shape kind and vertex count "
                             f"(got {sorted(kinds)})")
-    envs = [C.build_env(c, s) for c, s in zip(cfgs, shapes)]
     cfg0, t = cfgs[0], cfgs[0].trainer
     model = C.build_model(cfg0)
     rule = C.build_rule(cfg0)
     B = len(cfgs)
-    tasks = [Task(e.cost, jnp.float32(c.discount)) for e, c in zip(envs, cfgs)]
-    models, hist = train(stack(envs), stack([model] * B), rule, stack(tasks), epochs=t.epochs,
+    models, hist = train(stack(list(envs)), stack([model] * B), rule, stack(list(tasks)), epochs=t.epochs,
                          n_envs=t.n_envs, n_steps=t.n_steps, seed=cfg0.seed, chunk=t.chunk,
                          progress=cfg0.progress, batched=True, batch_method=batch_method)
     jax.block_until_ready(models)

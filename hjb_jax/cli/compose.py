@@ -56,7 +56,7 @@ class ComposeConfig:
 
 
 def validate(cfg: ComposeConfig) -> ComposeConfig:
-    from hjb_jax.config import ConfigError
+    from hjb_jax.config import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
     from hjb_jax.scenarios import validate_street_crossing
 
     if cfg.controller not in ("learned", "oracle"):
@@ -66,31 +66,16 @@ def validate(cfg: ComposeConfig) -> ComposeConfig:
             if not getattr(cfg, k):
                 raise ConfigError(f"controller=learned needs {k}=DIR (a primitive directory "
                                   "written by hjb-train)")
-    for k, lo in (("episodes", 1), ("gif_stride", 1), ("timing_calls", 1)):
-        v = getattr(cfg, k)
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise ConfigError(f"{k} must be an integer >= {lo} (got {v!r})")
-
-    def num(k):
-        v = getattr(cfg, k)
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{k} must be a number (got {v!r})") from None
-        if not math.isfinite(f):
-            raise ConfigError(f"{k} must be finite (got {v!r})")
-        return f
-
-    if not 0.0 < num("p") <= 1.0:
+    for k in ("episodes", "gif_stride", "timing_calls"):
+        check_int_at_least(k, getattr(cfg, k), 1)
+    if not 0.0 < check_finite("p", cfg.p) <= 1.0:
         raise ConfigError(f"p must be in (0, 1] (got {cfg.p})")
-    if num("c") <= 0.0:
-        raise ConfigError(f"c must be > 0 (got {cfg.c})")
-    if num("c") * float(cfg.scenario.dt) >= 1.0:
+    check_positive("c", cfg.c)
+    if float(cfg.c) * float(cfg.scenario.dt) >= 1.0:
         raise ConfigError(f"c * scenario.dt must be < 1 (got c={cfg.c}, dt={cfg.scenario.dt})")
     for k in ("V_min", "domain_margin", "oracle_margin", "cbf_tol"):
-        if num(k) < 0.0:
-            raise ConfigError(f"{k} must be >= 0 (got {getattr(cfg, k)})")
-    if not 0.0 < num("pullback") <= 1.0:
+        check_nonneg(k, getattr(cfg, k))
+    if not 0.0 < check_finite("pullback", cfg.pullback) <= 1.0:
         raise ConfigError(f"pullback must be in (0, 1] (got {cfg.pullback})")
     validate_street_crossing(cfg.scenario)
     return cfg
