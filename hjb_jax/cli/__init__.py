@@ -25,7 +25,8 @@ def compile_cache() -> str | None:
     The directory is ``$HJB_JAX_CACHE`` (default ``~/.cache/hjb_jax/xla``; ``off`` disables
     it), capped at 2 GiB (least recently used entries go first). A ``JAX_COMPILATION_CACHE_DIR``
     that the user set wins. JAX keys each entry by the program, the compiler flags, the
-    device and the jax version, so a stale entry is never used. Returns the directory in use.
+    device and the jax version, so a stale entry is never used. Returns the directory in use
+    (None when off, or when the ``filelock`` package that the size cap needs is missing).
     """
     import os
 
@@ -35,6 +36,10 @@ def compile_cache() -> str | None:
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
     d = os.environ.get(CACHE_ENV, os.path.join(os.path.expanduser("~"), ".cache", "hjb_jax", "xla"))
     if d.strip().lower() in ("", "0", "off", "none", "false"):
+        return None
+    try:  # jax enforces the size cap under a file lock; without the package, no cache
+        import filelock  # noqa: F401
+    except ImportError:
         return None
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
