@@ -13,12 +13,8 @@ settings.register_profile("ci", derandomize=True, print_blob=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-# The CLIs that tests start as subprocesses share one compilation cache per test session,
-# kept out of the user's ~/.cache (hjb_jax.cli.compile_cache).
-if "HJB_JAX_CACHE" not in os.environ:
-    import tempfile
-
-    os.environ["HJB_JAX_CACHE"] = tempfile.mkdtemp(prefix="hjb_jax_xla_")
+# The opt-in compilation cache stays off in tests unless a test turns it on for its subprocess.
+os.environ.pop("HJB_JAX_CACHE", None)
 
 
 @pytest.fixture(scope="session")

@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -294,15 +295,24 @@ def test_config_diff_names_keys_and_values():
     assert ("out_dir", a["out_dir"], "elsewhere") in C.diff(a, b)
 
 
-@pytest.mark.parametrize("setting,expect_files", [("DIR", True), ("off", False)])
-def test_cli_compile_cache_dir_and_off(tmp_path, setting, expect_files):
+@pytest.mark.parametrize("setting", ["DIR", "off", None])
+def test_cli_compile_cache_is_opt_in_and_keyed_by_cpu(tmp_path, setting):
+    import os
+
     d = tmp_path / "xla"
-    env = {k: v for k, v in __import__("os").environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    env["HJB_JAX_CACHE"] = str(d) if setting == "DIR" else setting
-    code = ("import jax, jax.numpy as jnp\nfrom hjb_jax.cli import compile_cache\nprint(compile_cache())\n"
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "HJB_JAX_CACHE")}
+    if setting is not None:
+        env["HJB_JAX_CACHE"] = str(d) if setting == "DIR" else setting
+    code = ("import hjb_jax, jax, jax.numpy as jnp, os\nfrom hjb_jax.cli import compile_cache\n"
+            "print(compile_cache())\nprint(os.environ.get('TF_CPP_MIN_LOG_LEVEL'))\n"
             "jax.jit(lambda x: jnp.sin(x) * 2)(jnp.ones(3)).block_until_ready()\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
                        check=False)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip().splitlines()[-1] == (str(d) if expect_files else "None")
-    assert (d.is_dir() and any(d.iterdir())) == expect_files
+    used, level = r.stdout.strip().splitlines()[-2:]
+    if setting == "DIR":
+        key = Path(used)
+        assert key.parent == d and key.name.startswith(__import__("platform").machine() + "-")
+        assert any(key.iterdir()) and level == env.get("TF_CPP_MIN_LOG_LEVEL", "3")
+    else:
+        assert used == "None" and not d.exists()

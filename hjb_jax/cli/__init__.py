@@ -19,28 +19,46 @@ def quiet_logs() -> None:
 CACHE_ENV = "HJB_JAX_CACHE"
 
 
-def compile_cache() -> str | None:
-    """Keep compiled XLA programs on disk, so that repeated runs and sweep jobs skip recompiling.
+def _host_key() -> str:
+    """A short tag of this host's CPU (architecture and feature flags): cache entries compiled
+    for one CPU are never loaded on another (XLA warns that a mismatch can raise SIGILL)."""
+    import hashlib
+    import platform
 
-    The directory is ``$HJB_JAX_CACHE`` (default ``~/.cache/hjb_jax/xla``; ``off`` disables
-    it), capped at 2 GiB (least recently used entries go first). A ``JAX_COMPILATION_CACHE_DIR``
-    that the user set wins. JAX keys each entry by the program, the compiler flags, the
-    device and the jax version, so a stale entry is never used. Returns the directory in use
-    (None when off, or when the ``filelock`` package that the size cap needs is missing).
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((ln for ln in f if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = platform.processor()
+    return f"{platform.machine()}-{hashlib.sha1(flags.encode()).hexdigest()[:12]}"
+
+
+def compile_cache() -> str | None:
+    """Opt-in: keep compiled XLA programs on disk, so that repeated runs skip recompiling.
+
+    ``HJB_JAX_CACHE=DIR`` turns it on (unset, empty or ``off``: off). Entries go to
+    ``DIR/<machine>-<CPU flags hash>``, capped at 2 GiB (least recently used first). With it
+    on, ``import hjb_jax`` sets ``TF_CPP_MIN_LOG_LEVEL=3`` unless set (XLA's C++ log then shows
+    only fatal errors), because loading each cached program logs a line about CPU tuning flags.
+    A ``JAX_COMPILATION_CACHE_DIR`` that the user set wins. JAX keys each entry by the
+    program, the compiler flags, the device and the jax version. Returns the directory in
+    use (None when off, or when the ``filelock`` package that the size cap needs is missing).
     """
     import os
 
-    import jax
-
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
-    d = os.environ.get(CACHE_ENV, os.path.join(os.path.expanduser("~"), ".cache", "hjb_jax", "xla"))
+    d = os.environ.get(CACHE_ENV, "")
     if d.strip().lower() in ("", "0", "off", "none", "false"):
         return None
     try:  # jax enforces the size cap under a file lock; without the package, no cache
         import filelock  # noqa: F401
     except ImportError:
         return None
+    import jax
+
+    d = os.path.join(os.path.expanduser(d), _host_key())
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", 2 << 30)
