@@ -111,10 +111,13 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         bad = ~(jnp.all(jnp.isfinite(new[0])) & jnp.all(jnp.isfinite(new[2])))
         return jax.tree.map(lambda o, n_: jnp.where(bad, o, n_), (z, s, y), new)
 
+    def dual_residual(z, y):
+        aty = y @ A
+        return jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
+
     def small(z, s, y):
         pres = jnp.max(jnp.abs(A @ z + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
-        aty = y @ A
-        dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
+        dres = dual_residual(z, y)
         # Stop once primal feasible with the gap closed. The dual residual need only be within
         # the ``converged`` bound (1e2 tol): on hard data it stalls near 3e-5 while the gap
         # keeps shrinking, and the 28 further iterations that a 1e-5 target cost on one seed
@@ -131,8 +134,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
 
     n_it, z, s, y = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y))
     pres = jnp.max(jnp.maximum(A @ z - b, 0.0), initial=0.0)
-    aty = y @ A
-    dres = jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
+    dres = dual_residual(z, y)
     gap = jnp.dot(s, y) / max(M, 1)
     ok = ((pres <= tol * (1 + jnp.max(jnp.abs(b), initial=0.0)))
           & (dres <= 1e2 * tol) & (gap <= tol))
