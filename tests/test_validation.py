@@ -272,16 +272,23 @@ def test_cli_exit_2_with_one_error_line(tmp_path, args, needle, warns):
     assert not (tmp_path / "x").exists()  # what Hydra wrote for the refused config is removed
 
 
-def test_cli_refused_config_keeps_an_existing_run(tmp_path):
-    """A refused config run into the directory of a finished run removes nothing of it."""
+@pytest.mark.parametrize("finished", [True, False])
+def test_cli_refused_config_keeps_an_existing_run(tmp_path, finished):
+    """A refused config run into the directory of a finished run, or of an interrupted one (a
+    checkpoint and a job log, no primitive yet), removes nothing of it."""
     d = tmp_path / "run"
-    save_primitive(d, gp_primitive())
-    (d / "value.png").write_bytes(b"png")
+    if finished:
+        save_primitive(d, gp_primitive())
+    (d / "train_state").mkdir(parents=True)
+    (d / "train_state" / "latest.json").write_text("{}")
+    (d / "train.log").write_text("earlier run\n")
     r = subprocess.run([sys.executable, "-m", "hjb_jax.cli.train", f"out_dir={d}", "element.width=-1"],
                        capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 2, r.stderr
-    assert (d / "primitive.json").is_file() and (d / "value.png").is_file()
-    load_primitive(d)
+    assert (d / "train_state" / "latest.json").is_file()
+    assert (d / "train.log").read_text().startswith("earlier run")
+    if finished:
+        load_primitive(d)
 
 
 def test_config_diff_names_keys_and_values():

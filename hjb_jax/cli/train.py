@@ -32,23 +32,18 @@ def _sweep_out_dir(cfg_dict) -> None:
 
 
 def _drop_hydra_files(out_dir) -> None:
-    """After a config that fails validation, remove what Hydra wrote for it (``.hydra/``, the
-    job log) from a run directory that holds no primitive, and the directory if that empties it."""
+    """After a config that fails validation, remove the run directory if it holds nothing but
+    what Hydra wrote for this invocation (``.hydra/`` and the job log). A directory with anything
+    else in it (a finished primitive, an interrupted run's checkpoint, figures) is left whole,
+    log included: Hydra appends to the job log, so it may hold an earlier run's lines."""
     import shutil
     from pathlib import Path
 
-    if not out_dir:
+    out = Path(out_dir) if out_dir else None
+    if out is None or not out.is_dir():
         return
-    out = Path(out_dir)
-    if not out.is_dir() or (out / "primitive.json").exists():
-        return
-    shutil.rmtree(out / ".hydra", ignore_errors=True)
-    for log in out.glob("*.log"):
-        log.unlink(missing_ok=True)
-    try:
-        out.rmdir()
-    except OSError:  # other files live there: keep them
-        pass
+    if all(p.name == ".hydra" or (p.is_file() and p.suffix == ".log") for p in out.iterdir()):
+        shutil.rmtree(out)
 
 
 def _task(cfg_dict):
