@@ -5,10 +5,12 @@ Nothing is written on import, and Hydra is imported only by ``hjb_jax.cli``.
 
 import os as _os
 
+from hjb_jax import _cache
+
 # With the opt-in compilation cache (HJB_JAX_CACHE, hjb_jax.cli.compile_cache), XLA logs a line
 # about CPU tuning flags for every program it loads; its C++ log level is read when jaxlib loads,
 # i.e. here, before the first jax import.
-if _os.environ.get("HJB_JAX_CACHE", "").strip().lower() not in ("", "0", "off", "none", "false"):
+if _cache.requested():
     _os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 from hjb_jax.primitive import Primitive, load_primitive, save_primitive  # noqa: E402

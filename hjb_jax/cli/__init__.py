@@ -16,9 +16,6 @@ def quiet_logs() -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
-CACHE_ENV = "HJB_JAX_CACHE"
-
-
 def _host_key() -> str:
     """A short tag of this host's CPU (architecture and feature flags): cache entries compiled
     for one CPU are never loaded on another (XLA warns that a mismatch can raise SIGILL)."""
@@ -47,10 +44,12 @@ def compile_cache() -> str | None:
     """
     import os
 
+    from hjb_jax import _cache
+
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
-    d = os.environ.get(CACHE_ENV, "")
-    if d.strip().lower() in ("", "0", "off", "none", "false"):
+    d = _cache.requested()
+    if d is None:
         return None
     try:  # jax enforces the size cap under a file lock; without the package, no cache
         import filelock  # noqa: F401
@@ -58,7 +57,7 @@ def compile_cache() -> str | None:
         return None
     import jax
 
-    d = os.path.join(os.path.expanduser(d), _host_key())
+    d = os.path.join(d, _host_key())
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", 2 << 30)
