@@ -4,9 +4,9 @@
 
 Both sides run the full pipeline (train, evaluate against the exact reference,
 save the primitive; figures off) on the same B configs, in this one process:
-the sequential side calls ``hjb_jax.pipeline.run`` B times (as a Python loop
+the sequential side calls ``hjb_jax.runs.pipeline.run`` B times (as a Python loop
 over configs would; each call compiles its own program), the batched side calls
-``hjb_jax.pipeline.run_batch`` once. Elements: 4x2-family rectangles whose width
+``hjb_jax.runs.pipeline.run_batch`` once. Elements: 4x2-family rectangles whose width
 (``--vary width``: 2.0 .. 5.5) or +x speed (``--vary speed``: 0 .. 0.7) varies,
 discount 0 for speeds and 0.1 for widths, the default trainer of the model.
 Prints one markdown table and the ratio; ``--json`` writes the numbers.
@@ -27,7 +27,7 @@ import numpy as np
 
 
 def configs(model: str, B: int, vary: str, budget: float):
-    from hjb_jax import config as C
+    from hjb_jax.config import schema as C
 
     out = []
     for b in range(B):
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     import jax
 
-    from hjb_jax.pipeline import run, run_batch
+    from hjb_jax.runs.pipeline import run, run_batch
 
     cfgs = configs(a.model, a.B, a.vary, a.budget)
     with tempfile.TemporaryDirectory() as tmp:

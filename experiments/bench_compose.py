@@ -58,8 +58,8 @@ def _time_all(fns: dict, n: int, rounds: int = 10, warmup: int = 20) -> dict[str
 
 
 def _untrained(kind: str, width: float, height: float, velocity):
-    from hjb_jax import config as C
-    from hjb_jax.primitive import Primitive
+    from hjb_jax.config import schema as C
+    from hjb_jax.primitive.core import Primitive
 
     cfg = C.TrainConfig()
     cfg.element.width, cfg.element.height, cfg.element.velocity = width, height, list(velocity)
@@ -84,11 +84,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     a = ap.parse_args(argv)
 
-    from hjb_jax import compose as Cm
-    from hjb_jax import qcqp
-    from hjb_jax import scenarios as S
-    from hjb_jax.baselines.oracle import make_oracle
-    from hjb_jax.primitive import load_primitive
+    from hjb_jax.compose import composer as Cm
+    from hjb_jax.qcqp import exact as qcqp
+    from hjb_jax.scenarios import street as S
+    from hjb_jax.compose.oracle import make_oracle
+    from hjb_jax.primitive.core import load_primitive
 
     cfg = S.StreetCrossing(cars_per_lane=a.cars_per_lane)
     scene = S.street_scene(cfg)

@@ -1,6 +1,6 @@
 """``make compare``: HJB primitives (GP, MLP) against PPO on the same element tasks.
 
-1. Trains, from scratch and in-process (``hjb_jax.pipeline.run`` on configs
+1. Trains, from scratch and in-process (``hjb_jax.runs.pipeline.run`` on configs
    composed from ``conf/`` exactly as ``hjb-train`` would), three primitives per
    case:
 
@@ -72,7 +72,7 @@ def compose_cfg(overrides: list[str]):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from hjb_jax import config as C
+    from hjb_jax.config import schema as C
     from hjb_jax.cli import CONF_DIR
     from hjb_jax.cli.train import _register
 
@@ -83,7 +83,7 @@ def compose_cfg(overrides: list[str]):
 
 
 def train(overrides: list[str], out: Path) -> dict:
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     cfg, d = compose_cfg(overrides + [f"out_dir={out}"])
     print(f"[compare] hjb-train {' '.join(overrides)}", flush=True)
@@ -103,10 +103,10 @@ def train(overrides: list[str], out: Path) -> dict:
 
 
 class _Ref:
-    """The exact reference as a duck-typed primitive, for ``hjb_jax.plotting``."""
+    """The exact reference as a duck-typed primitive, for ``hjb_jax.plotting.primitive``."""
 
     def __init__(self, prim, discount):
-        from hjb_jax import reference as ref
+        from hjb_jax.reference import exact as ref
 
         self.shape, self.velocity = prim.shape, prim.velocity
         self._fn, _ = ref.reference(prim.shape, np.asarray(prim.velocity), float(prim.cost.q), discount)
@@ -120,7 +120,7 @@ class _Ref:
 
 def figure(case: str, dirs: dict[str, Path], discount: float, out: Path) -> Path:
     from hjb_jax import load_primitive
-    from hjb_jax.plotting import _plt, policy_field, value_contours
+    from hjb_jax.plotting.primitive import _plt, policy_field, value_contours
 
     plt = _plt()
     prims = {name: load_primitive(d) for name, d in dirs.items()}

@@ -1,6 +1,6 @@
 """``make demo``: train a goal and a car primitive, then cross a street with them.
 
-1. Trains (in-process, ``hjb_jax.pipeline.run``) a 2x2 static goal primitive and a
+1. Trains (in-process, ``hjb_jax.runs.pipeline.run``) a 2x2 static goal primitive and a
    4x2 car primitive driving +x at 0.8, both with the default GP trainer at
    ``discount = 0``, into ``demo_out/goal`` and ``demo_out/car`` (skipped when a
    primitive is already there; ``--retrain`` forces it). By default it trains on
@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def train(name: str, element: str, out: Path, small: bool) -> dict:
-    from hjb_jax import config as C
-    from hjb_jax.pipeline import run
+    from hjb_jax.config import schema as C
+    from hjb_jax.runs.pipeline import run
 
     cfg = C.TrainConfig()
     cfg.element = C.ElementConfig(**{

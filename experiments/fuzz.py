@@ -11,7 +11,7 @@ constant speed along its heading in ``[0, 1.2]`` (so some outrun the agent,
 are parked far away, where no trusted disc reaches (so they are inactive), which
 keeps every array shape fixed: one jitted, vmapped ``lax.scan`` over time per chunk.
 
-Controller: the learned composer of :mod:`hjb_jax.compose` (default parameters).
+Controller: the learned composer of :mod:`hjb_jax.compose.composer` (default parameters).
 With ``--primitives DIR`` (holding ``goal/`` and ``obstacle/`` written by hjb-train)
 every obstacle uses the trained car primitive, so its size and speed are those the
 primitive was trained with (poses, headings and counts stay random). Without it
@@ -21,7 +21,7 @@ compile).
 
 Counts (JSON to ``--out`` and a printed table): steps with any NaN/inf in ``u`` or
 in the composer's ``ComposeInfo`` (must be 0), steps with ``|u| > u_max``, CBF
-violations (the discrete condition of :func:`hjb_jax.scenarios.cbf_violations`),
+violations (the discrete condition of :func:`hjb_jax.scenarios.street.cbf_violations`),
 infeasible QP steps, and episode outcomes (collision / success / timeout).
 Exit status 1 if any step had a NaN/inf or |u| > u_max.
 
@@ -51,12 +51,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax import compose as Cm
-from hjb_jax import reference as ref
-from hjb_jax.cost import Cost
-from hjb_jax.geometry import Rectangle
-from hjb_jax.primitive import Primitive, load_primitive
-from hjb_jax.scenarios import cbf_violations
+from hjb_jax.compose import composer as Cm
+from hjb_jax.reference import exact as ref
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.geometry import Rectangle
+from hjb_jax.primitive.core import Primitive, load_primitive
+from hjb_jax.scenarios.street import cbf_violations
 
 U_MAX, DT, AGENT_RADIUS, C_CBF = 1.0, 0.1, 0.1, 1.0
 PARK = 1e4  # parked obstacles sit this far away (inactive: outside every trusted disc)

@@ -13,18 +13,18 @@ from hjb_jax import _cache
 if _cache.requested():
     _os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
-from hjb_jax.primitive import Primitive, load_primitive, save_primitive  # noqa: E402
+from hjb_jax.primitive.core import Primitive, load_primitive, save_primitive  # noqa: E402
 
 __all__ = ["Primitive", "load_primitive", "save_primitive"]
 __version__ = "0.1.0"
 
 
 def _register_gym() -> None:
-    """``gymnasium.make("hjb_jax/Element-v0")`` (``hjb_jax.gym_env``); the module loads on first make."""
+    """``gymnasium.make("hjb_jax/Element-v0")`` (``hjb_jax.baselines.gym_env``); the module loads on first make."""
     import gymnasium
 
     if "hjb_jax/Element-v0" not in gymnasium.registry:
-        gymnasium.register(id="hjb_jax/Element-v0", entry_point="hjb_jax.gym_env:ElementGymEnv")
+        gymnasium.register(id="hjb_jax/Element-v0", entry_point="hjb_jax.baselines.gym_env:ElementGymEnv")
 
 
 _register_gym()

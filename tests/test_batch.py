@@ -8,9 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from hjb_jax import config as C
-from hjb_jax.pipeline import run, run_batch
-from hjb_jax.primitive import load_primitive
+from hjb_jax.config import schema as C
+from hjb_jax.runs.pipeline import run, run_batch
+from hjb_jax.primitive.core import load_primitive
 
 
 def _mlp_cfg(width, velocity=(0.0, 0.0)):

@@ -20,13 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import compose as Cm
-from hjb_jax import reference as ref
-from hjb_jax import scenarios as S
-from hjb_jax.baselines.oracle import make_oracle
-from hjb_jax.cost import Cost
-from hjb_jax.geometry import make_shape
-from hjb_jax.primitive import Primitive
+from hjb_jax.compose import composer as Cm
+from hjb_jax.reference import exact as ref
+from hjb_jax.scenarios import street as S
+from hjb_jax.compose.oracle import make_oracle
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.geometry import make_shape
+from hjb_jax.primitive.core import Primitive
 
 CAR_V = (0.8, 0.0)
 step = jax.jit(Cm.compose_step)
@@ -324,7 +324,7 @@ def test_street_crossing_oracle_and_exact_composer(car, goal):
 
 
 def test_scenario_config_errors():
-    from hjb_jax.config import ConfigError
+    from hjb_jax.config.schema import ConfigError
 
     with pytest.raises(ConfigError, match="lane_direction"):
         S.street_scene(S.StreetCrossing(lane_direction=[1]))

@@ -19,11 +19,11 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hjb_jax import compose as Cm
-from hjb_jax.cost import Cost
-from hjb_jax.geometry import make_shape
+from hjb_jax.compose import composer as Cm
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.geometry import make_shape
 from hjb_jax.models.gp import GPModel, disc_base_points
-from hjb_jax.primitive import Primitive
+from hjb_jax.primitive.core import Primitive
 
 J_MAX = 20
 N_AGENTS = 48

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path
 
-from hjb_jax.geometry import (
+from hjb_jax.element.geometry import (
     Circle,
     Polygon,
     Rectangle,

@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjb_jax import geometry
+from hjb_jax.element import geometry
 
 coord = st.floats(-8.0, 8.0, allow_nan=False, allow_infinity=False)
 point = st.tuples(coord, coord)

@@ -6,11 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax import geometry
-from hjb_jax.cost import Cost
-from hjb_jax.dynamics import ElementDynamics
-from hjb_jax.env import EnvParams, Transition, flatten, rollout_explore
-from hjb_jax.hjb import LossWeights, advantages, branch_report, hjb_loss
+from hjb_jax.element import geometry
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics
+from hjb_jax.element.env import EnvParams, Transition, flatten, rollout_explore
+from hjb_jax.learn.hjb import LossWeights, advantages, branch_report, hjb_loss
 from hjb_jax.models.base import ValueModel
 
 

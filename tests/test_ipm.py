@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import piqp
 
-from hjb_jax.ipm import solve_qp
+from hjb_jax.learn.ipm import solve_qp
 
 
 def _problem(seed, n=20, M=150):

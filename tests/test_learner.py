@@ -12,12 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import env as envlib
-from hjb_jax import geometry
-from hjb_jax import reference as ref
-from hjb_jax.cost import Cost
-from hjb_jax.dynamics import ElementDynamics
-from hjb_jax.primitive import PrimitiveLoadError, load_primitive
+from hjb_jax.element import env as envlib
+from hjb_jax.element import geometry
+from hjb_jax.reference import exact as ref
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics
+from hjb_jax.primitive.core import PrimitiveLoadError, load_primitive
 
 
 def _params(w=4.0, h=2.0, v=(0.0, 0.0)):
@@ -73,7 +73,7 @@ def test_second_call_does_not_recompile():
 
 @pytest.fixture(scope="module")
 def static_run(small_cfg, tmp_path_factory):
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     out = tmp_path_factory.mktemp("static")
     cfg = small_cfg(figures=True)
@@ -153,7 +153,7 @@ def test_corrupted_or_wrong_version_primitive_is_refused(static_run, tmp_path):
 def test_small_moving_case_gets_the_drift(small_cfg, tmp_path):
     """The car at 0.8 along +x, lambda = 0, small GP: against Eq. (9).
     Measured about 0.06 / 0.95; bar 0.12 / 0.92. V must be lower ahead than behind."""
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0})
     m = run(cfg, tmp_path)
@@ -185,7 +185,7 @@ def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):
         (["cost.q=nan"], "cost.q"),
     ]
     for over, needle in cases:
-        r = subprocess.run([sys.executable, "-m", "hjb_jax.train", f"out_dir={tmp_path}/x", *over],
+        r = subprocess.run([sys.executable, "-m", "hjb_jax.learn.train", f"out_dir={tmp_path}/x", *over],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode != 0, over
         assert needle in r.stderr, (over, r.stderr[-2000:])
@@ -196,7 +196,7 @@ def test_small_mlp_run_gets_the_drift(small_cfg, tmp_path):
     """MLP default trainer (maximal subsolution in a GP basis, then the Sobolev/Adam fit),
     the car at 0.8, lambda = 0, half the data and 600 fit steps. Measured 0.068 / 0.990;
     bar 0.15 / 0.92 (issue 3's MLP bar). V must be lower ahead than behind."""
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0, "model.type": "mlp",
                        "trainer.rule": "distill", "trainer.name": "mlp", "trainer.fit_steps": 600,

@@ -2,9 +2,9 @@
 
 The run (default static 4x2 rectangle, GP on a 1 m grid, 137 base points, one epoch of
 150 x 30 transitions) is done once as is (float32; the critic QP is float64 inside a
-scoped x64 in both runs, see ``hjb_jax.updates``) and once with every array of the
+scoped x64 in both runs, see ``hjb_jax.learn.rules``) and once with every array of the
 environment, model and task cast to float64 under ``jax.enable_x64(True)``. The
-exploration randoms are drawn in float32 in both (``hjb_jax.env``), so the two runs see
+exploration randoms are drawn in float32 in both (``hjb_jax.element.env``), so the two runs see
 the same transitions and the gap is rounding only.
 
 Measured on the evaluation grid (the 5 m disc outside the element, 0.25 m spacing),
@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import config as C
-from hjb_jax import reference as ref
-from hjb_jax.train import train
-from hjb_jax.updates import Task
+from hjb_jax.config import schema as C
+from hjb_jax.reference import exact as ref
+from hjb_jax.learn.train import train
+from hjb_jax.learn.rules import Task
 
 V_RTOL, U_RTOL = 1e-4, 5e-4
 

@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import config as C
-from hjb_jax import env as envlib
-from hjb_jax import geometry
+from hjb_jax.config import schema as C
+from hjb_jax.element import env as envlib
+from hjb_jax.element import geometry
 from hjb_jax.baselines.task import default_exit_penalty
-from hjb_jax.cost import Cost
-from hjb_jax.dynamics import ElementDynamics, clip_norm
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics, clip_norm
 
 pytest.importorskip("brax")
 
@@ -67,7 +67,7 @@ def test_brax_face_agrees_with_the_learner_step():
     assert s1.done.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(s1.metrics["contact"]), term.astype(np.float32))
     # the default penalty bounds the exact cost to go from anywhere in the disc (Eq. 9)
-    from hjb_jax import reference as ref
+    from hjb_jax.reference import exact as ref
 
     fn, _ = ref.reference(p.shape, np.array([0.8, 0.0]), 0.5, 0.0)
     assert float(jnp.max(fn(ref.evaluation_grid(p.shape, 5.5, 0.25))[0])) < pen
@@ -149,7 +149,7 @@ def test_export_reproduces_brax_networks():
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     """A short brax PPO run through ``pipeline.run`` (about 25 s on 2 cores, compile included)."""
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     cfg = _ppo_cfg(num_timesteps=50_000, num_envs=128, batch_size=128, num_minibatches=4,
                    num_evals=2, policy_hidden=[32, 32], value_hidden=[32, 32])
@@ -169,9 +169,9 @@ def test_short_brax_ppo_run_improves_its_return(short_run):
 
 def test_ppo_primitive_round_trip(short_run):
     from hjb_jax import load_primitive
-    from hjb_jax.compose import _value_policy
+    from hjb_jax.compose.composer import _value_policy
     from hjb_jax.models.ppo import PPOModel
-    from hjb_jax.primitive import Primitive, save_primitive
+    from hjb_jax.primitive.core import Primitive, save_primitive
 
     cfg, out, _ = short_run
     prim = load_primitive(out)
@@ -237,7 +237,7 @@ def test_sb3_check_env_and_export():
     from stable_baselines3.common.env_checker import check_env
 
     from hjb_jax.baselines.sb3 import export_sb3
-    from hjb_jax.gym_env import ElementGymEnv
+    from hjb_jax.baselines.gym_env import ElementGymEnv
 
     env = ElementGymEnv(velocity=[0.8, 0.0])
     check_env(env)
@@ -258,7 +258,7 @@ def test_sb3_check_env_and_export():
 @pytest.mark.slow
 def test_brax_ppo_reaches_cosine_on_the_static_rectangle(tmp_path):
     """Acceptance: the default trainer/ppo.yaml budget reaches mean policy cosine >= 0.9 (Eq. 8)."""
-    from hjb_jax.pipeline import run
+    from hjb_jax.runs.pipeline import run
 
     m = run(_ppo_cfg(), tmp_path)
     assert m["policy_cosine"] >= 0.9, m

@@ -1,7 +1,7 @@
-"""hjb_jax.qcqp (Eq. (12) of MATH.md) against an independent float64 reference.
+"""hjb_jax.qcqp.exact (Eq. (12) of MATH.md) against an independent float64 reference.
 
 The reference below is written for this test only and shares no code with
-hjb_jax.qcqp. Where the library picks the nearest feasible candidate, the
+hjb_jax.qcqp.exact. Where the library picks the nearest feasible candidate, the
 reference *certifies* optimality: a point is accepted only if it satisfies the
 KKT conditions (primal feasibility and non-negative multipliers, solved for
 explicitly), in float64. The least-violation value is certified the same way,
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from hjb_jax.qcqp import QPSolution, polygon_rows, solve, solve_piqp
+from hjb_jax.qcqp.exact import QPSolution, polygon_rows, solve, solve_piqp
 
 # ----------------------------------------------------------------------------
 # Independent reference, float64 NumPy, vectorised over N instances of equal M.

@@ -1,4 +1,4 @@
-"""Property tests (hypothesis) for ``hjb_jax.qcqp.solve``, Eq. (12) of MATH.md.
+"""Property tests (hypothesis) for ``hjb_jax.qcqp.exact.solve``, Eq. (12) of MATH.md.
 
 Every example is padded to ``M_MAX`` rows with zero rows ``0 u <= 1`` (which hold
 for every ``u``), so the jitted solver compiles once per method for the whole file.
@@ -28,7 +28,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hjb_jax.qcqp import solve, solve_piqp
+from hjb_jax.qcqp.exact import solve, solve_piqp
 
 M_MAX = 20
 N_POLY = 512

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax.geometry import Circle, Rectangle, make_shape, random_polygon
-from hjb_jax.reference import (
+from hjb_jax.element.geometry import Circle, Rectangle, make_shape, random_polygon
+from hjb_jax.reference.exact import (
     evaluation_grid,
     exact_moving,
     exact_static,

@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import config as C
-from hjb_jax.checkpoint import CheckpointError, latest_meta, load_train_state, save_train_state
-from hjb_jax.primitive import load_primitive
-from hjb_jax.train import TrainingDiverged, TrainState
+from hjb_jax.config import schema as C
+from hjb_jax.runs.checkpoint import CheckpointError, latest_meta, load_train_state, save_train_state
+from hjb_jax.primitive.core import load_primitive
+from hjb_jax.learn.train import TrainingDiverged, TrainState
 
 ROOT = Path(__file__).resolve().parents[1]
 # A small multi-epoch MLP run (Adam): 200 epochs, a checkpoint every 10.
@@ -144,7 +144,7 @@ def test_corrupted_truncated_and_wrong_version(tmp_path):
 
 
 def test_diverged_names_first_bad_epoch():
-    from hjb_jax.train import _check_finite
+    from hjb_jax.learn.train import _check_finite
 
     st, _ = _state()
     infos = {"loss": np.array([1.0, 2.0, np.nan, np.inf]), "contact": np.array([0.0, np.inf, 0.0, 0.0])}

@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax import compose as Cm
-from hjb_jax import config as C
-from hjb_jax import qcqp
-from hjb_jax.cost import Cost
-from hjb_jax.geometry import make_shape
+from hjb_jax.compose import composer as Cm
+from hjb_jax.config import schema as C
+from hjb_jax.qcqp import exact as qcqp
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.geometry import make_shape
 from hjb_jax.models.gp import GPModel, disc_base_points
-from hjb_jax.primitive import Primitive, PrimitiveLoadError, load_primitive, save_primitive
+from hjb_jax.primitive.core import Primitive, PrimitiveLoadError, load_primitive, save_primitive
 
 NAN, INF = float("nan"), float("inf")
 
@@ -183,8 +183,8 @@ def test_compose_step_flags_non_finite_states(scene):
 def test_oracle_flags_non_finite_states():
     """The oracle baseline: a NaN agent made every row inactive and the step was reported
     feasible (u = 0); now it is flagged."""
-    from hjb_jax.baselines.oracle import make_oracle, oracle_step
-    from hjb_jax.scenarios import StreetCrossing, street_scene
+    from hjb_jax.compose.oracle import make_oracle, oracle_step
+    from hjb_jax.scenarios.street import StreetCrossing, street_scene
 
     scene = street_scene(StreetCrossing(cars_per_lane=1, car_gap=20.0))
     orc = make_oracle(scene)

@@ -6,7 +6,7 @@ def train_baseline(cfg, shape, progress: bool = True):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from hjb_jax import config as C
+    from hjb_jax.config import schema as C
 
     env_params = C.build_env(cfg, shape, exploring=False)  # actions bounded by u_max ...
     bound = cfg.trainer.ppo.action_bound

@@ -1,6 +1,6 @@
 """The element task as a discrete-time RL environment: a brax ``Env`` face.
 
-A thin adapter over :func:`hjb_jax.env.step` (MATH.md section 7). One step of
+A thin adapter over :func:`hjb_jax.element.env.step` (MATH.md section 7). One step of
 ``dt`` under the action ``a`` in ``[-1, 1]^2`` (brax PPO's ``tanh`` output):
 
 - input ``u = clip_norm(u_max * a, u_max)``: the box ``[-u_max, u_max]^2`` is
@@ -14,7 +14,7 @@ A thin adapter over :func:`hjb_jax.env.step` (MATH.md section 7). One step of
 - the step limit (``max_steps``) is brax's ``EpisodeWrapper`` truncation.
 
 Observation: the relative position ``x`` (2,). Episodes start from
-:func:`hjb_jax.env.reset` (uniform in the disc, with ``near_fraction`` of them in
+:func:`hjb_jax.element.env.reset` (uniform in the disc, with ``near_fraction`` of them in
 the band near ``S``). Note that brax's auto-reset restores the first observation
 cached for each env slot (shared/NOTES-brax.md); the start distribution is
 sampled once per slot.
@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from hjb_jax import env as envlib
+from hjb_jax.element import env as envlib
 from hjb_jax.baselines.task import action_to_input, default_exit_penalty, env_step
 
 __all__ = ["ElementBraxEnv", "action_to_input", "default_exit_penalty", "env_step"]

@@ -2,7 +2,7 @@
 
 ``train_ppo`` runs ``brax.training.agents.ppo.train`` (unpatched) on
 :class:`hjb_jax.baselines.brax_env.ElementBraxEnv` and returns the model plus a
-history in the shape ``hjb_jax.pipeline.run`` expects (``train_seconds``,
+history in the shape ``hjb_jax.runs.pipeline.run`` expects (``train_seconds``,
 ``env_steps``, per-checkpoint arrays). Not jittable as a whole: brax's loop is
 Python over jitted epochs. At each of brax's evaluation points the hook
 ``policy_params_fn`` exports the current networks and, when an exact reference
@@ -23,8 +23,8 @@ import time
 import jax
 import numpy as np
 
-from hjb_jax import config as C
-from hjb_jax import env as envlib
+from hjb_jax.config import schema as C
+from hjb_jax.element import env as envlib
 from hjb_jax.models.ppo import PPOModel
 
 
@@ -59,7 +59,7 @@ def export_brax(params, u_max: float, reward_scaling: float, activation: str,
 
 def reference_on_grid(cfg: C.TrainConfig, shape):
     """``(grid, V_ref, u_ref)`` on the evaluation disc, or ``None`` (no exact reference)."""
-    from hjb_jax import reference as ref
+    from hjb_jax.reference import exact as ref
 
     if cfg.reference == "none" or float(cfg.cost.q) <= 0 or float(cfg.cost.r) != 1.0:
         return None
@@ -72,7 +72,7 @@ def reference_on_grid(cfg: C.TrainConfig, shape):
 
 def checkpoint_metrics(model, refgrid) -> dict[str, float]:
     """Policy cosine / vector error and V error of ``model`` on the reference grid."""
-    from hjb_jax.evaluate import compare
+    from hjb_jax.learn.diagnostics import compare
 
     if refgrid is None:
         return {}

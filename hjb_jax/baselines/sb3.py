@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from hjb_jax import config as C
-from hjb_jax import env as envlib
+from hjb_jax.config import schema as C
+from hjb_jax.element import env as envlib
 from hjb_jax.models.ppo import PPOModel
 
 
@@ -61,7 +61,7 @@ def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, prog
     from stable_baselines3.common.env_util import make_vec_env
 
     from hjb_jax.baselines.ppo import checkpoint_metrics, discounting, reference_on_grid
-    from hjb_jax.gym_env import ElementGymEnv
+    from hjb_jax.baselines.gym_env import ElementGymEnv
 
     p = C.validate_ppo(cfg.trainer.ppo, sb3=True)
     if cfg.element.kind == "random_polygon":

@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from hjb_jax import env as envlib
-from hjb_jax.dynamics import clip_norm
+from hjb_jax.element import env as envlib
+from hjb_jax.element.dynamics import clip_norm
 
 
 def default_exit_penalty(params: envlib.EnvParams, discount: float = 0.0) -> float:

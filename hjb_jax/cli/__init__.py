@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")  # shipped inside the package
 
 
 def quiet_logs() -> None:
@@ -71,9 +71,9 @@ def run_cli(fn):
     term and the last good checkpoint."""
     from omegaconf.errors import OmegaConfBaseException
 
-    from hjb_jax.checkpoint import CheckpointError
-    from hjb_jax.config import ConfigError
-    from hjb_jax.primitive import PrimitiveLoadError
+    from hjb_jax.runs.checkpoint import CheckpointError
+    from hjb_jax.config.schema import ConfigError
+    from hjb_jax.primitive.core import PrimitiveLoadError
 
     quiet_logs()
     compile_cache()

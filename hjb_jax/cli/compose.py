@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
-from hjb_jax.scenarios import StreetCrossing
+from hjb_jax.scenarios.street import StreetCrossing
 
 SNAPSHOT_STEPS = (0, 50, 100, 150, 200)
 
@@ -30,7 +30,7 @@ class ComposeConfig:
     """Every key of ``hjb-compose`` (Hydra structured config: unknown keys fail).
 
     ``p``, ``c``, ``V_min``, ``domain_margin`` and ``pullback`` configure the learned
-    composer (:func:`hjb_jax.compose.make_composer`); ``c`` is also the oracle's CBF
+    composer (:func:`hjb_jax.compose.composer.make_composer`); ``c`` is also the oracle's CBF
     rate and ``oracle_margin`` its distance margin beyond the agent radius.
     """
 
@@ -56,8 +56,8 @@ class ComposeConfig:
 
 
 def validate(cfg: ComposeConfig) -> ComposeConfig:
-    from hjb_jax.config import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
-    from hjb_jax.scenarios import validate_street_crossing
+    from hjb_jax.config.schema import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
+    from hjb_jax.scenarios.street import validate_street_crossing
 
     if cfg.controller not in ("learned", "oracle"):
         raise ConfigError(f"controller must be learned or oracle (got {cfg.controller!r})")
@@ -84,19 +84,19 @@ def validate(cfg: ComposeConfig) -> ComposeConfig:
 def build_controller(cfg: ComposeConfig, scene):
     """The learned composer or the oracle for ``scene`` (raises ConfigError /
     PrimitiveLoadError on bad input)."""
-    from hjb_jax.config import ConfigError
+    from hjb_jax.config.schema import ConfigError
 
     if cfg.controller == "oracle":
-        from hjb_jax.baselines.oracle import make_oracle
+        from hjb_jax.compose.oracle import make_oracle
 
         return make_oracle(scene, c=cfg.c, margin=cfg.oracle_margin)
-    from hjb_jax.compose import make_composer
-    from hjb_jax.primitive import load_primitive
-    from hjb_jax.scenarios import element_specs
+    from hjb_jax.compose.composer import make_composer
+    from hjb_jax.primitive.core import load_primitive
+    from hjb_jax.scenarios.street import element_specs
 
     goal_dir, car_dir = cfg.goal, cfg.obstacle
     if cfg.library:
-        from hjb_jax.library import LibraryError, resolve
+        from hjb_jax.primitive.library import LibraryError, resolve
 
         try:
             goal_dir, car_dir = resolve(cfg.library, cfg.goal), resolve(cfg.library, cfg.obstacle)
@@ -233,8 +233,8 @@ def run(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     import jax
     import numpy as np
 
-    from hjb_jax import scenarios as S
-    from hjb_jax.config import to_dict
+    from hjb_jax.scenarios import street as S
+    from hjb_jax.config.schema import to_dict
 
     t_start = time.perf_counter()
     validate(cfg)
@@ -282,7 +282,7 @@ def run(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
 
 
 def _task(cfg_dict):
-    from hjb_jax import config as C
+    from hjb_jax.config import schema as C
 
     cfg = C.from_dict(ComposeConfig, cfg_dict)
     m = run(cfg, resolved=cfg_dict)

@@ -16,7 +16,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from hjb_jax import library as L
+    from hjb_jax.primitive import library as L
 
     ap = argparse.ArgumentParser(prog="hjb-library", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)

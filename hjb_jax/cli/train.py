@@ -1,4 +1,4 @@
-"""``hjb-train`` / ``python -m hjb_jax.train``: train one element primitive (Hydra)."""
+"""``hjb-train`` / ``python -m hjb_jax.learn.train``: train one element primitive (Hydra)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
 def _register():
     from hydra.core.config_store import ConfigStore
 
-    from hjb_jax.config import TrainConfig
+    from hjb_jax.config.schema import TrainConfig
 
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
@@ -47,8 +47,8 @@ def _drop_hydra_files(out_dir) -> None:
 
 
 def _task(cfg_dict):
-    from hjb_jax import config as C
-    from hjb_jax.pipeline import run
+    from hjb_jax.config import schema as C
+    from hjb_jax.runs.pipeline import run
 
     _sweep_out_dir(cfg_dict)
     cfg = C.from_dict(C.TrainConfig, cfg_dict)

@@ -17,7 +17,7 @@ class ValueModel(eqx.Module):
     in a critic head and an actor head (GP, MLP) name those fields in
     ``critic_field`` / ``actor_field`` and provide ``critic_features``,
     ``critic_directional`` and ``actor_features``; the second-order rules of
-    ``hjb_jax.updates`` use that view.
+    ``hjb_jax.learn.rules`` use that view.
     """
 
     critic_field: ClassVar[str] = ""

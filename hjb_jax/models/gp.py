@@ -93,7 +93,7 @@ class GPModel(ValueModel):
     def policy(self, x):
         return rbf(x, self.base, self.lengthscale) @ (self.kinv @ self.mu_u)
 
-    # --- linear-in-the-head view shared with the MLP (used by hjb_jax.updates)
+    # --- linear-in-the-head view shared with the MLP (used by hjb_jax.learn.rules)
     @property
     def critic_head(self):
         return self.mu_v

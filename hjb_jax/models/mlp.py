@@ -5,7 +5,7 @@ linear *head*: ``V(x) = value_scale * [phi(x), 1] . w_V`` and
 ``u*(x) = [psi(x), 1] @ W_u``. Keeping the head explicit lets the same
 second-order machinery as the GP work on it: with the hidden features fixed the
 model is linear in its heads, so the maximal-subsolution QP and the
-Levenberg-Marquardt actor fit (``hjb_jax.updates``) polish a first-order run.
+Levenberg-Marquardt actor fit (``hjb_jax.learn.rules``) polish a first-order run.
 Inputs are divided by ``input_scale`` (the domain radius).
 """
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from hjb_jax.dynamics import clip_norm
+from hjb_jax.element.dynamics import clip_norm
 from hjb_jax.models.base import ValueModel
 
 ACTIVATIONS = {"swish": jax.nn.swish, "tanh": jnp.tanh, "relu": jax.nn.relu}

@@ -1,6 +1,6 @@
 """The element task as a gymnasium ``Env``: ``gymnasium.make("hjb_jax/Element-v0", ...)``.
 
-A thin adapter over :func:`hjb_jax.env.reset` and
+A thin adapter over :func:`hjb_jax.element.env.reset` and
 :func:`hjb_jax.baselines.task.env_step` (the same step as the brax face):
 
 - observation: the relative position ``x``, float32 (2,);
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax import env as envlib
+from hjb_jax.element import env as envlib
 from hjb_jax.baselines.task import default_exit_penalty, env_step
 
 ENV_ID = "hjb_jax/Element-v0"
@@ -44,7 +44,7 @@ def make_params(kind="rectangle", width=4.0, height=2.0, radius=1.0, vertices=No
                 q=0.5, r=1.0, dt=0.1, max_steps=100, domain_radius=5.5, u_max=1.0, near_fraction=0.0,
                 near_band=1.0) -> envlib.EnvParams:
     """``EnvParams`` of an element task (``u_bound = u_max``); raises ``ConfigError`` on bad input."""
-    from hjb_jax import config as C
+    from hjb_jax.config import schema as C
 
     e = C.ElementConfig(kind=kind, width=width, height=height, radius=radius, vertices=vertices,
                         velocity=list(velocity))
@@ -101,4 +101,4 @@ class ElementGymEnv(gym.Env):
 def register() -> None:
     """Register ``hjb_jax/Element-v0`` with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="hjb_jax.gym_env:ElementGymEnv")
+        gym.register(id=ENV_ID, entry_point="hjb_jax.baselines.gym_env:ElementGymEnv")

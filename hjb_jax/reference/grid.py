@@ -1,6 +1,6 @@
 """The grid HJB solver: semi-Lagrangian value iteration (MATH.md section 4).
 
-A method independent of the closed forms in ``hjb_jax.reference``, used to
+A method independent of the closed forms in ``hjb_jax.reference.exact``, used to
 cross-check them and as the reference for moving elements with ``discount > 0``
 (``reference(..., method="grid")``). Same setting: ``R = I``, ``u_c = 0``,
 ``C = 1/2 |u|^2 + q``, ``xdot = u - v``, ``V = 0`` on ``S``.
@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from hjb_jax.geometry import Shape
-from hjb_jax.geometry import _float as _f
-from hjb_jax.geometry import _safe_norm as _norm
+from hjb_jax.element.geometry import Shape
+from hjb_jax.element.geometry import _float as _f
+from hjb_jax.element.geometry import _safe_norm as _norm
 
 # ----------------------------------------------------------------------------
 # Grid solver: semi-Lagrangian value iteration

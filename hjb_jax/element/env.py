@@ -21,15 +21,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from hjb_jax.cost import Cost
-from hjb_jax.dynamics import ElementDynamics, clip_norm
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics, clip_norm
 
 
 class EnvParams(eqx.Module):
     """Everything that defines one element task.
 
     Attributes:
-        shape: the element set ``S`` (a ``hjb_jax.geometry`` shape).
+        shape: the element set ``S`` (a ``hjb_jax.element.geometry`` shape).
         dynamics: relative dynamics (element motion).
         cost: running cost, Eq. (2).
         dt: time step of the simulator.

@@ -16,15 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax import config as C
-from hjb_jax import env as envlib
-from hjb_jax import geometry
-from hjb_jax import reference as ref
-from hjb_jax.checkpoint import latest_meta, load_train_state, save_train_state
-from hjb_jax.evaluate import compare, hjb_residual
-from hjb_jax.primitive import Primitive, save_primitive
-from hjb_jax.train import TrainingDiverged, TrainState, resolve_batch_method, stack, train, unstack
-from hjb_jax.updates import Task
+from hjb_jax.config import schema as C
+from hjb_jax.element import env as envlib
+from hjb_jax.element import geometry
+from hjb_jax.reference import exact as ref
+from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_state
+from hjb_jax.learn.diagnostics import compare, hjb_residual
+from hjb_jax.primitive.core import Primitive, save_primitive
+from hjb_jax.learn.train import TrainingDiverged, TrainState, resolve_batch_method, stack, train, unstack
+from hjb_jax.learn.rules import Task
 
 
 def evaluate_primitive(prim: Primitive, env_params, cfg: C.TrainConfig) -> dict:
@@ -213,7 +213,7 @@ def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict,
                       "trainer.qp_iters or more transitions may help", stacklevel=3)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     if cfg.figures:
-        from hjb_jax import plotting
+        from hjb_jax.plotting import primitive as plotting
 
         plotting.primitive_figures(prim, out, eval_radius=cfg.env.eval_radius)
     metrics["wall_seconds"] = time.perf_counter() - t_start
@@ -260,7 +260,7 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
     ``batch_size`` and ``batch_train_seconds`` (the wall time of the whole batch;
     ``train_seconds`` is that divided by B).
 
-    ``batch_method`` (``auto`` | ``vmap`` | ``map``) is that of ``hjb_jax.train.train``.
+    ``batch_method`` (``auto`` | ``vmap`` | ``map``) is that of ``hjb_jax.learn.train.train``.
 
     Returns:
         the B metrics dicts.

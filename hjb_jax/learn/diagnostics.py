@@ -13,9 +13,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from hjb_jax import env as envlib
-from hjb_jax import reference
-from hjb_jax.hjb import advantages
+from hjb_jax.element import env as envlib
+from hjb_jax.reference import exact as reference
+from hjb_jax.learn.hjb import advantages
 
 
 def compare(V, u, V_ref, u_ref) -> dict[str, Array]:

@@ -1,4 +1,4 @@
-# hjb-train: one element primitive. Every key is typed by hjb_jax.config.TrainConfig.
+# hjb-train: one element primitive. Every key is typed by hjb_jax.config.schema.TrainConfig.
 defaults:
   - train_schema
   - element: rectangle

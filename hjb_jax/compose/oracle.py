@@ -10,7 +10,7 @@ velocity ``v_j``) the barrier is the true signed distance minus a margin,
 so ``hdot_j + c h_j >= 0`` is the row ``-n_j^T u <= c h_j - n_j^T v_j``. The
 nominal input (the goal CLF's minimiser for ``V_goal = |p - p_goal|``) is
 ``u_max`` towards the goal centre. The QP is Eq. (12), solved by the same
-:func:`hjb_jax.qcqp.solve`.
+:func:`hjb_jax.qcqp.exact.solve`.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from hjb_jax import qcqp
-from hjb_jax.compose import ComposeInfo, rot, to_element_frame
+from hjb_jax.qcqp import exact as qcqp
+from hjb_jax.compose.composer import ComposeInfo, rot, to_element_frame
 
 __all__ = ["Oracle", "make_oracle", "oracle_step"]
 
@@ -55,7 +55,7 @@ class Oracle(eqx.Module):
 
 def make_oracle(scene, c: float = 1.0, margin: float = 0.05,
                 sensing_radius: float = float("inf")) -> Oracle:
-    """The oracle for a :class:`hjb_jax.scenarios.Scene`; ``margin`` is added to the agent radius."""
+    """The oracle for a :class:`hjb_jax.scenarios.street.Scene`; ``margin`` is added to the agent radius."""
     f32 = jnp.float32
     J = scene.n_cars
     return Oracle(shape=scene.car_shape, headings=scene.headings, velocities=scene.velocities,
@@ -66,7 +66,7 @@ def make_oracle(scene, c: float = 1.0, margin: float = 0.05,
 
 
 def oracle_step(oracle: Oracle, agent_pos, element_positions):
-    """One oracle step; same outputs as :func:`hjb_jax.compose.compose_step` (with
+    """One oracle step; same outputs as :func:`hjb_jax.compose.composer.compose_step` (with
     ``info.V`` the true signed distances). Pure: jit and vmap it."""
     agent_pos = jnp.asarray(agent_pos, jnp.float32)
     pos = jnp.asarray(element_positions, jnp.float32)

@@ -8,8 +8,8 @@ cars' current positions (as a sensor would give them), through
 
     controller.step(agent_pos (2,), car_positions (J, 2)) -> (u (2,), ComposeInfo)
 
-which both :class:`hjb_jax.compose.Composer` (learned, model-free) and
-:class:`hjb_jax.baselines.oracle.Oracle` (model-based) implement.
+which both :class:`hjb_jax.compose.composer.Composer` (learned, model-free) and
+:class:`hjb_jax.compose.oracle.Oracle` (model-based) implement.
 
 :func:`rollout` is one ``lax.scan`` over time; :func:`rollout_batch` vmaps it
 over seeds (one jit boundary). :func:`episode_metrics` turns a batch of
@@ -38,9 +38,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from hjb_jax.compose import ElementSpec, to_element_frame
-from hjb_jax.config import ConfigError
-from hjb_jax.geometry import Rectangle
+from hjb_jax.compose.composer import ElementSpec, to_element_frame
+from hjb_jax.config.schema import ConfigError
+from hjb_jax.element.geometry import Rectangle
 
 __all__ = [
     "COLLISION",

@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from hjb_jax.hjb import LossWeights, hjb_loss
-from hjb_jax.ipm import solve_qp
+from hjb_jax.learn.hjb import LossWeights, hjb_loss
+from hjb_jax.learn.ipm import solve_qp
 from hjb_jax.models.gp import GPModel
 
 

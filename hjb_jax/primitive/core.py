@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax import geometry
-from hjb_jax.cost import Cost
+from hjb_jax.element import geometry
+from hjb_jax.element.cost import Cost
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.models.ppo import PPOModel

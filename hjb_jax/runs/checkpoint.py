@@ -13,7 +13,7 @@ only then replaces ``latest.json`` (``os.replace`` is atomic on POSIX), so a
 run killed at any instant leaves either the old or the new checkpoint, never a
 half-written one. Loading reads JSON and raw arrays only; nothing is unpickled
 or executed. A resumed run reproduces an uninterrupted one exactly because the
-epoch keys derive from the seed alone (``hjb_jax.train``).
+epoch keys derive from the seed alone (``hjb_jax.learn.train``).
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def load_train_state(run_dir, like, *, config: dict | None = None):
     if meta is None:
         raise CheckpointError(f"{root}: no checkpoint (latest.json missing)")
     if config is not None:
-        from hjb_jax.config import diff
+        from hjb_jax.config.schema import diff
 
         d = [f"{k} ({a!r} in the checkpoint, {b!r} now)"
              for k, a, b in diff(meta.get("config", {}), config, ignore=_NEUTRAL)]

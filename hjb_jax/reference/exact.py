@@ -16,7 +16,7 @@ traced). Points inside ``S`` get ``V = 0`` and ``u = 0``.
 - :func:`exact_static`: Eq. (8), any shape, any ``lambda >= 0``.
 - :func:`exact_moving`: Eq. (9), ``lambda = 0``, any ``v``.
 - :func:`semi_analytic`: any ``v`` and ``lambda`` (Pontryagin; 1-D search in the arrival time).
-- :func:`grid_solve` (in ``hjb_jax.reference_grid``, re-exported here):
+- :func:`grid_solve` (in ``hjb_jax.reference.grid``, re-exported here):
   semi-Lagrangian value iteration on a grid, a method independent of the
   three formulas, used to cross-check them.
 """
@@ -30,10 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from hjb_jax.geometry import Circle, Polygon, Rectangle, Shape
-from hjb_jax.geometry import _float as _f
-from hjb_jax.geometry import _safe_norm as _norm
-from hjb_jax.reference_grid import GridSolution, grid_solve
+from hjb_jax.element.geometry import Circle, Polygon, Rectangle, Shape
+from hjb_jax.element.geometry import _float as _f
+from hjb_jax.element.geometry import _safe_norm as _norm
+from hjb_jax.reference.grid import GridSolution, grid_solve
 
 __all__ = [
     "GridSolution",

@@ -2,13 +2,13 @@
 
 One epoch = ``n_envs`` episodes stepped ``n_steps`` times (``env.rollout_explore``:
 vmap over episodes, ``lax.scan`` over time) then one call of the update rule
-(``hjb_jax.updates``). Epochs are a ``lax.scan`` too; the jit boundary is one
+(``hjb_jax.learn.rules``). Epochs are a ``lax.scan`` too; the jit boundary is one
 *chunk* of epochs, and the Python loop over chunks exists only for the progress
 bar, logging and checkpoints. Every random number derives from ``seed``: the
 epoch keys are ``split(PRNGKey(seed), epochs)`` whatever the chunking, so a
 resumed run reproduces an uninterrupted one.
 
-Run as a script (``python -m hjb_jax.train`` or ``hjb-train``) it is the Hydra CLI
+Run as a script (``python -m hjb_jax.learn.train`` or ``hjb-train``) it is the Hydra CLI
 of ``hjb_jax.cli.train``.
 """
 
@@ -21,8 +21,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from hjb_jax import env as envlib
-from hjb_jax.updates import Task, UpdateRule
+from hjb_jax.element import env as envlib
+from hjb_jax.learn.rules import Task, UpdateRule
 
 
 class TrainingDiverged(FloatingPointError):

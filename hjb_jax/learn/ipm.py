@@ -3,7 +3,7 @@
     minimise  1/2 z^T P z + c^T z    subject to   A z <= b,
 
 with ``P`` symmetric positive definite (n, n), ``A`` (M, n), ``b`` (M,). It is the
-engine of the maximal-subsolution critic fit (``hjb_jax.updates``): n is the
+engine of the maximal-subsolution critic fit (``hjb_jax.learn.rules``): n is the
 number of GP base points (hundreds), M the number of sampled transitions (tens of
 thousands), so each iteration is dominated by forming ``A^T W A`` (M n^2 flops)
 and one Cholesky factorisation (n^3 / 3). Products with ``A^T`` are written

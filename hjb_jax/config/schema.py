@@ -370,7 +370,7 @@ def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:
 
 # ----------------------------------------------------------------------------- builders
 def build_shape(e: ElementConfig):
-    from hjb_jax import geometry
+    from hjb_jax.element import geometry
 
     if e.kind == "random_polygon":
         return geometry.random_polygon(e.polygon_seed, n_vertices=e.n_vertices, radius=e.radius)
@@ -385,9 +385,9 @@ def build_shape(e: ElementConfig):
 
 
 def build_env(cfg: TrainConfig, shape=None, exploring: bool = True):
-    from hjb_jax.cost import Cost
-    from hjb_jax.dynamics import ElementDynamics
-    from hjb_jax.env import EnvParams
+    from hjb_jax.element.cost import Cost
+    from hjb_jax.element.dynamics import ElementDynamics
+    from hjb_jax.element.env import EnvParams
 
     shape = build_shape(cfg.element) if shape is None else shape
     ev = cfg.env
@@ -418,7 +418,7 @@ def build_model(cfg: TrainConfig, key=None):
 
 def build_polish_rule(cfg: TrainConfig):
     """The maximal-subsolution rule (used as the default GP rule and as the polish step)."""
-    from hjb_jax.updates import maximal_subsolution
+    from hjb_jax.learn.rules import maximal_subsolution
 
     t = cfg.trainer
     return maximal_subsolution(reg=t.ridge, qp_iters=t.qp_iters, actor_iters=t.actor_iters,
@@ -428,8 +428,8 @@ def build_polish_rule(cfg: TrainConfig):
 def build_rule(cfg: TrainConfig):
     import optax
 
-    from hjb_jax.hjb import LossWeights
-    from hjb_jax.updates import first_order, maximal_subsolution
+    from hjb_jax.learn.hjb import LossWeights
+    from hjb_jax.learn.rules import first_order, maximal_subsolution
 
     t = cfg.trainer
     if t.rule == "maximal_subsolution":
@@ -437,7 +437,7 @@ def build_rule(cfg: TrainConfig):
                                    n_positivity=t.n_positivity, max_contacts=t.max_contacts)
     if t.rule == "distill":
         from hjb_jax.models.gp import GPModel, disc_base_points
-        from hjb_jax.updates import subsolution_distill
+        from hjb_jax.learn.rules import subsolution_distill
 
         m = cfg.model
         aux = GPModel(disc_base_points(cfg.env.domain_radius + m.base_margin, m.spacing), m.lengthscale,

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from hjb_jax.cost import Cost
-from hjb_jax.env import Transition
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.env import Transition
 
 
 class LossWeights(eqx.Module):
@@ -118,7 +118,7 @@ def branch_report(model, tr: Transition, cost: Cost, discount, env_params, key,
     Uses only observed transitions and closed-loop rollouts of the candidate's
     own policy in the environment (no access to ``f`` or ``g``).
     """
-    from hjb_jax.evaluate import rollout_cost  # local: evaluate imports this module
+    from hjb_jax.learn.diagnostics import rollout_cost  # local: evaluate imports this module
 
     adv = advantages(model, tr, cost, discount)
     res = jnp.sqrt(jnp.mean((adv.actor - adv.critic) ** 2))

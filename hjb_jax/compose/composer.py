@@ -7,7 +7,7 @@ jittable, vmappable control law
 
     u = argmin_u |u - u_g|^2   s.t.   Eq. (11) for each active obstacle,  |u| <= u_max
 
-(Eq. (12)), solved exactly by :func:`hjb_jax.qcqp.solve`.
+(Eq. (12)), solved exactly by :func:`hjb_jax.qcqp.exact.solve`.
 
 Frames (MATH.md section 6): obstacle ``j`` with pose ``(p_j, theta_j)`` is
 evaluated at ``x_j = Rot(theta_j)^T (p_agent - p_j)`` and its policy is rotated
@@ -39,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from hjb_jax import qcqp
+from hjb_jax.qcqp import exact as qcqp
 from hjb_jax.models.gp import GPModel
-from hjb_jax.primitive import Primitive
+from hjb_jax.primitive.core import Primitive
 
 __all__ = [
     "ComposeInfo",
@@ -283,7 +283,7 @@ class ComposeInfo(NamedTuple):
         G: (J, 2) world-frame rows of Eq. (11) (zero rows for inactive obstacles).
         rhs: (J,) right-hand sides (1 for inactive obstacles: ``0 u <= 1``).
         u_goal: (2,) ``u_g``, the goal primitive's world-frame input.
-        feasible: () bool, from :func:`hjb_jax.qcqp.solve`; also False when an input
+        feasible: () bool, from :func:`hjb_jax.qcqp.exact.solve`; also False when an input
             position was NaN/inf or a model gave NaN/inf inside its trusted disc.
         violation: () largest normalised row violation of the returned ``u``.
     """
