@@ -2,10 +2,10 @@
 
 One process measures, for M = 1, 8, 32 rows (m = 2):
 
-* ``jax``: ``jax.jit(jax.vmap(hjb_jax.qcqp.exact.solve))`` over N problems; compile
+* ``jax``: ``jax.jit(jax.vmap(hjb_jax.qcqp.solve))`` over N problems; compile
   time (trace + XLA compile) reported separately; run time is the median of
   ``--repeats`` calls, each ended by ``block_until_ready``.
-* ``piqp``: ``hjb_jax.qcqp.exact.solve_piqp`` (same semantics, ball replaced by an
+* ``piqp``: ``solve_piqp`` of ``tests/piqp_reference.py`` (same semantics, ball replaced by an
   inscribed ``--n-poly``-gon, phase-1 LP when infeasible) called problem by
   problem on ``--n-piqp`` problems; the rate is extrapolated.
 * ``piqp_update``: the fastest way to drive PIQP here, one DenseSolver set up
@@ -24,6 +24,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -31,7 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax.qcqp.exact import polygon_rows, solve, solve_piqp
+from hjb_jax.qcqp import solve
+
+# The PIQP reference solver is test code (tests/piqp_reference.py), not library code: the
+# library has one QCQP solver. Put the repository root on the path to import it from tests/.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.piqp_reference import polygon_rows, solve_piqp  # noqa: E402
 
 
 def machine() -> dict:

@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from piqp_reference import polygon_rows, solve_piqp
 from scipy.optimize import minimize
 
-from hjb_jax.qcqp.exact import QPSolution, polygon_rows, solve, solve_piqp
+from hjb_jax.qcqp import QPSolution, solve
 
 # ----------------------------------------------------------------------------
 # Independent reference, float64 NumPy, vectorised over N instances of equal M.
@@ -228,17 +229,17 @@ def reference(r, G, h, R):
 
 
 @functools.cache
-def batched(method="auto"):
-    return jax.jit(jax.vmap(functools.partial(solve, method=method)))
+def batched():
+    return jax.jit(jax.vmap(solve))
 
 
 @functools.cache
-def single(method="auto"):
-    return jax.jit(functools.partial(solve, method=method))
+def single():
+    return jax.jit(solve)
 
 
-def run_jax(r, G, h, R, dtype=jnp.float32, method="auto"):
-    out = batched(method)(*(jnp.asarray(x, dtype) for x in (r, G, h, R)))
+def run_jax(r, G, h, R, dtype=jnp.float32):
+    out = batched()(*(jnp.asarray(x, dtype) for x in (r, G, h, R)))
     return jax.tree.map(np.asarray, out)
 
 
@@ -282,7 +283,7 @@ def test_reference_agrees_with_slsqp():
 
 
 # ----------------------------------------------------------------------------
-# Exactness of the m = 2 path on 10,000+ random float32 instances.
+# Exactness on 10,000+ random float32 instances.
 # ----------------------------------------------------------------------------
 
 
@@ -357,9 +358,9 @@ def test_exact_m2_random(random_results):
 # ----------------------------------------------------------------------------
 
 
-def _solve32(r, G, h, R, method="auto"):
+def _solve32(r, G, h, R):
     args = (r, np.reshape(G, (-1, len(r))), h, R)
-    return single(method)(*(jnp.asarray(x, jnp.float32) for x in args))
+    return single()(*(jnp.asarray(x, jnp.float32) for x in args))
 
 
 def test_empty_constraints_project_onto_ball():
@@ -405,10 +406,9 @@ def test_extreme_inputs_stay_finite_and_in_the_ball():
         ([f32.max, -f32.max], [[1, 0], [-1, 0], [0, 1]], [-0.5, -0.5, 0.0], 2.0),
     ]
     for r, G, h, R in cases:
-        for method in ("exact", "barrier"):
-            s = _solve32(r, np.array(G, float), np.array(h, float), R, method)
-            assert np.all(np.isfinite(s.u)) and not np.isnan(s.violation), (r, G, h, method)
-            assert np.linalg.norm(s.u) <= R * (1 + 1e-5)
+        s = _solve32(r, np.array(G, float), np.array(h, float), R)
+        assert np.all(np.isfinite(s.u)) and not np.isnan(s.violation), (r, G, h)
+        assert np.linalg.norm(s.u) <= R * (1 + 1e-5)
 
 
 def test_infeasible_slab_returns_closest_least_violating_input():
@@ -417,11 +417,10 @@ def test_infeasible_slab_returns_closest_least_violating_input():
     G = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
     h = np.array([-0.5, -0.5, 10.0])
     for r, expect in (([2.0, 0.3], [0.0, 0.3]), ([-1.0, 5.0], [0.0, 1.0])):
-        for method in ("exact", "barrier"):
-            s = _solve32(r, G, h, 1.0, method)
-            assert not s.feasible
-            assert abs(s.violation - 0.5) < 1e-4
-            np.testing.assert_allclose(s.u, expect, atol=2e-3 if method == "barrier" else 1e-5)
+        s = _solve32(r, G, h, 1.0)
+        assert not s.feasible
+        assert abs(s.violation - 0.5) < 1e-4
+        np.testing.assert_allclose(s.u, expect, atol=1e-5)
     # A triangle with no interior point: value from the reference.
     G = np.array([[1.0, 0.0], [-0.5, 0.866], [-0.5, -0.866]])
     h = np.array([-0.2, -0.2, -0.2])
@@ -431,47 +430,13 @@ def test_infeasible_slab_returns_closest_least_violating_input():
     assert abs(s.violation - t[0]) < 1e-5 and abs(t[0] - 0.2) < 1e-3
 
 
-# ----------------------------------------------------------------------------
-# General m (barrier path) against SLSQP.
-# ----------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("m", [3, 5])
-def test_general_m_against_slsqp(m):
-    rng = np.random.default_rng(m)
-    N, M = 120, 6
-    R = np.exp(rng.uniform(np.log(0.5), np.log(2.0), N))
-    r = rng.normal(size=(N, m)) * R[:, None]
-    a = rng.normal(size=(N, M, m))
-    a /= np.linalg.norm(a, axis=-1, keepdims=True)
-    b = R[:, None] * rng.uniform(-0.1, 1.0, (N, M))
-    G = a * 10.0 ** rng.uniform(-2, 2, (N, M, 1))
-    h = b * np.linalg.norm(G, axis=-1)
-    G, h, r, R = (x.astype(np.float32) for x in (G, h, r, R))
-    out = jax.tree.map(np.asarray, jax.jit(jax.vmap(solve))(r, G, h, R))
-    assert np.all(np.isfinite(out.u))
-    assert np.all(np.linalg.norm(out.u, axis=1) <= R * (1 + 1e-5))
-    errs = []
-    for n in range(N):
-        res = _slsqp(*(x.astype(np.float64) for x in (r[n], G[n], h[n], R[n])))
-        if res is None:
-            continue  # SLSQP found no feasible point (infeasible or it failed)
-        assert out.feasible[n]
-        errs.append(np.linalg.norm(out.u[n] - res.x) / max(1.0, np.linalg.norm(r[n])))
-    errs = np.array(errs)
-    print(f"\nm={m}: {len(errs)} feasible, max err {errs.max():.2e}, converged {out.converged.mean():.2f}")
-    assert len(errs) >= 80 and errs.max() <= 1e-4 and np.median(errs) <= 1e-5
-
-
-def test_barrier_agrees_with_exact_on_m2(random_results):
-    M, (r, G, h, R), ref, _ = random_results[2]
-    out = run_jax(r, G, h, R, method="barrier")
-    f = ref["feasible"] & ref["qp_ok"] & (ref["margin"] > 1e-3)
-    err = np.linalg.norm(out.u - ref["u"], axis=1)[f] / np.maximum(1, np.linalg.norm(r[f], axis=1))
-    cert = out.converged[f]
-    print(f"\nbarrier on m=2, M={M}: max err {err.max():.2e}, certified {cert.mean():.3f}")
-    assert np.all(out.feasible[f]) and err.max() <= 1e-3 and cert.mean() >= 0.9
-    assert err[cert].max() <= 1e-5
+def test_only_planar_inputs():
+    """m != 2 is refused at trace time with a message naming the shape."""
+    for m in (1, 3):
+        with pytest.raises(ValueError, match=r"m = 2"):
+            solve(np.zeros(m), np.ones((2, m)), np.ones(2), 1.0)
+    with pytest.raises(ValueError, match="do not match"):
+        solve(np.zeros(2), np.ones((2, 3)), np.ones(2), 1.0)
 
 
 # ----------------------------------------------------------------------------

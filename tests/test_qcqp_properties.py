@@ -1,7 +1,7 @@
 """Property tests (hypothesis) for ``hjb_jax.qcqp.exact.solve``, Eq. (12) of MATH.md.
 
 Every example is padded to ``M_MAX`` rows with zero rows ``0 u <= 1`` (which hold
-for every ``u``), so the jitted solver compiles once per method for the whole file.
+for every ``u``), so the jitted solver compiles once for the whole file.
 
 The optimality reference is PIQP (an interior-point QP solver, a code path that
 shares nothing with ``solve``'s candidate enumeration), used twice to sandwich the
@@ -27,8 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from piqp_reference import solve_piqp
 
-from hjb_jax.qcqp.exact import solve, solve_piqp
+from hjb_jax.qcqp import solve
 
 M_MAX = 20
 N_POLY = 512
@@ -38,8 +39,8 @@ SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @functools.cache
-def jsolve(method="exact"):
-    return jax.jit(functools.partial(solve, method=method))
+def jsolve():
+    return jax.jit(solve)
 
 
 def pad(G, h, M=M_MAX):
@@ -48,10 +49,10 @@ def pad(G, h, M=M_MAX):
     return np.vstack([G, np.zeros((k, 2))]), np.concatenate([h, np.ones(k)])
 
 
-def run(r, G, h, R, method="exact"):
+def run(r, G, h, R):
     G, h = pad(G, h)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    s = jsolve(method)(f32(r), f32(G), f32(h), f32(R))
+    s = jsolve()(f32(r), f32(G), f32(h), f32(R))
     return jax.tree.map(np.asarray, s)
 
 
@@ -178,14 +179,14 @@ def degenerate(draw):
 
 
 @settings(max_examples=120, **SETTINGS)
-@given(degenerate(), st.sampled_from(["exact", "barrier"]))
-def test_never_nan_and_flags_bad_input(prob, method):
+@given(degenerate())
+def test_never_nan_and_flags_bad_input(prob):
     """Whatever the input (m = 2, M = 1..20), no output is NaN, |u| <= u_max, and a row
     with a NaN/inf normal or a NaN offset forces ``feasible`` False, a NaN target
     forces ``converged`` False."""
     r, G, h, R = prob
     with np.errstate(all="ignore"):
-        s = run(r, G, h, R, method)
+        s = run(r, G, h, R)
     for name in ("u", "violation"):
         assert not np.any(np.isnan(getattr(s, name))), (name, s)
     assert np.all(np.isfinite(s.u))
@@ -203,28 +204,6 @@ def test_never_nan_and_flags_bad_input(prob, method):
             a = G32[nz] / scale[nz, None]
             n = np.linalg.norm(a, axis=1)
             res = (a @ s.u - h32[nz] / scale[nz]) / n
-        # the documented tolerance (feas_tol u_max, barrier: feas_tol (u_max + min(|u_ref|, 1e3 u_max))),
-        # doubled for re-evaluation in float64 of the float32 rows
-        rn = np.linalg.norm(np.where(np.isnan(r), 0.0, np.clip(r, -3e38, 3e38)))
-        scale_r = R if method == "exact" else R + min(rn, 1e3 * R)
-        assert np.all(res[np.isfinite(res)] <= 2 * 64 * np.finfo(np.float32).eps * scale_r + 1e-30), res
-
-
-@settings(max_examples=30, **SETTINGS)
-@given(st.just(3), st.integers(0, 8), st.integers(0, 2**31 - 1))
-def test_barrier_general_m_feasible_output_and_no_nan(m, M, seed):
-    """The barrier path (m = 3, M = 0..8, rows scaled 1e-3..1e3): finite output in the ball;
-    flagged feasible => rows hold within its stated tolerance feas_tol (u_max + min(|u_ref|,
-    1e3 u_max)). (One m keeps it to one compile; the degenerate-input test covers barrier m = 2.)"""
-    rng = np.random.default_rng(seed)
-    G = rng.normal(size=(M, m)) * 10.0 ** rng.integers(-3, 4, size=(M, 1))
-    h = rng.uniform(-1.2, 1.5, M) * np.linalg.norm(G, axis=1)
-    r = rng.normal(size=m) * 3.0
-    G, h = np.vstack([G, np.zeros((8 - M, m))]), np.concatenate([h, np.ones(8 - M)])
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    s = jax.tree.map(np.asarray, jsolve("auto")(f32(r), f32(G), f32(h), f32(1.0)))
-    assert np.all(np.isfinite(s.u)) and np.linalg.norm(s.u) <= 1.0 + 1e-5
-    if s.feasible and M:
-        a, b = unit_rows(G[:M], h[:M])
-        tol = 64 * np.finfo(np.float32).eps * (1.0 + min(np.linalg.norm(r), 1e3))
-        assert np.max(a @ s.u - b) <= tol + 1e-6
+        # the documented tolerance feas_tol u_max, doubled for re-evaluation in float64 of the
+        # float32 rows
+        assert np.all(res[np.isfinite(res)] <= 2 * 64 * np.finfo(np.float32).eps * R + 1e-30), res

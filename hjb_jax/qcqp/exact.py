@@ -5,13 +5,13 @@ Eq. (12) of MATH.md: every control step the composer solves
     u = argmin_u |u - u_ref|^2   s.t.   G u <= h,   |u| <= u_max,
 
 one row of ``G u <= h`` per active obstacle (Eq. (11)). ``solve`` is pure JAX
-and works under ``jit`` and ``vmap``. For ``m = 2`` (the composer's case) it is
-exact: it enumerates every candidate active set, O(M^2) candidate points,
-vectorised. For other ``m`` it runs a fixed-length two-phase log-barrier
-Newton method. ``solve_piqp`` is a NumPy cross-check through PIQP, with the
-ball replaced by an inscribed polygon; it is not jittable.
+and works under ``jit`` and ``vmap``. It handles ``m = 2`` (a planar input,
+the composer's case) and is exact there: it enumerates every candidate active
+set, O(M^2) candidate points, vectorised. Other ``m`` raise ``ValueError``.
+(The tests cross-check it against PIQP and a KKT-certified NumPy reference:
+``tests/piqp_reference.py``, ``tests/test_qcqp.py``.)
 
-Conventions shared by both solvers:
+Conventions:
 
 * Rows are normalised, ``a_i = G_i / |G_i|`` and ``b_i = h_i / |G_i|``, so a
   violation ``a_i u - b_i`` is a distance in units of ``u``. A row whose
@@ -19,7 +19,6 @@ Conventions shared by both solvers:
   iff ``h_i >= 0`` and no ``u`` can change that.
 * ``violation`` is ``max(0, max_i (a_i u - b_i), max_{zero rows} -h_i)``.
 * ``feasible`` is True iff every non-zero row holds within ``feas_tol u_max``
-  (exact path; ``feas_tol (u_max + min(|u_ref|, 1e3 u_max))`` for the barrier)
   and every zero row has ``h_i >= 0``.
 * When the non-zero rows cannot all hold inside the ball, the returned ``u`` is
   a *least-violating* input: it minimises the largest normalised violation
@@ -29,7 +28,7 @@ Conventions shared by both solvers:
   tolerance). Zero rows do not enter that choice, since no ``u`` changes them.
   The result never holds NaN, and ``|u| <= u_max`` up to rounding.
 
-Cost of the exact path: O(M^2) candidate points, each checked against M rows,
+Cost: O(M^2) candidate points, each checked against M rows,
 plus an O(M^3) least-violation pass (skipped by a ``lax.cond`` when the problem
 is feasible; under ``vmap`` the cond is a select, so a batch pays for it: a branch
 costs as much as both), i.e. O(M^3) multiply-adds and O(M^2) memory.
@@ -42,42 +41,33 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float
 
-# Offsets b_i / u_max are clipped to this range inside the solvers. A row with
+# Offsets b_i / u_max are clipped to this range inside the solver. A row with
 # b_i > u_max holds everywhere in the ball, so the upper clip changes nothing;
 # the lower clip only caps, for the choice of a least-violating u, violations
 # of rows missed by more than 1e3 u_max (the reported violation is not capped).
 _B_LO, _B_HI = -1e3, 3.0
-# Tolerances grow with |u_ref| / u_max (rounding in the barrier's polish), up
-# to this cap.
-_R_CAP = 1e3
 
 
 class QPSolution(NamedTuple):
     """Solution of Eq. (12); a pytree, so it batches under ``vmap``.
 
     Attributes:
-        u: (m,) the returned input.
+        u: (2,) the returned input.
         feasible: () bool, see the module docstring.
         violation: () max normalised violation of ``u`` (>= 0).
-        converged: () bool. Always True for the exact ``m = 2`` path (no
-            iteration). For the barrier path, True iff the polished point
-            passed the KKT certificate (feasible, multipliers >= 0), i.e. it
-            is optimal to working precision; False means ``u`` is the raw
-            barrier iterate, typically within ~1e-3 relative.
+        converged: () bool. There is no iteration to stop short (the answer is
+            exact), so this is False only when ``u_ref`` held a NaN (read as 0).
         active: (M,) bool, non-zero rows whose normalised residual is within
             tolerance of ``max(0, worst violation)``.
-        iterations: () int32, Newton steps run (fixed by the schedule; 0 for
-            the exact path).
     """
 
-    u: Float[Array, " m"]
+    u: Float[Array, " 2"]
     feasible: Bool[Array, ""]
     violation: Float[Array, ""]
     converged: Bool[Array, ""]
     active: Bool[Array, " M"]
-    iterations: Int[Array, ""]
 
 
 def _float_dtype(*xs):
@@ -90,11 +80,6 @@ def _norm(v):
     peak = jnp.max(jnp.abs(v))
     safe = jnp.where(peak > 0, peak, 1.0)
     return jnp.where(peak > 0, peak * jnp.sqrt(jnp.sum((v / safe) ** 2)), 0.0)
-
-
-def _tol_scale(r):
-    """1 + min(|r|, _R_CAP): the scale of tolerances for a target r (unit ball)."""
-    return 1.0 + jnp.minimum(_norm(r), _R_CAP)
 
 
 def _cross(p, q):
@@ -151,7 +136,7 @@ def _normalise_rows(G, h, zero_row_tol):
 
 
 # ----------------------------------------------------------------------------
-# Exact m = 2 path, in unit-disk coordinates x = u / u_max.
+# The m = 2 solver, in unit-disk coordinates x = u / u_max.
 # ----------------------------------------------------------------------------
 
 
@@ -317,179 +302,11 @@ def _solve_disk(r, a, b, tol):
 
 
 # ----------------------------------------------------------------------------
-# General m: two-phase log-barrier Newton method, fixed iteration count.
-# ----------------------------------------------------------------------------
-
-
-def _barrier_newton(z, obj, C, d, m, mus, n_ls):
-    """Minimise obj(z) / mu - sum log(d - C z) - log(1 - |z[:m]|^2) along ``mus``.
-
-    One damped Newton step per entry of ``mus``. The step length is the
-    largest of ``n_ls`` halvings of 0.99 times the largest strictly feasible
-    step (capped at 1) at which the directional derivative is still <= 0, so
-    the barrier function never increases. The test uses the derivative, not
-    function values, because near the optimum float32 cannot resolve the
-    decrease in value.
-
-    Args:
-        z: (n,) strictly feasible start. obj: z -> (grad (n,), hess (n, n)).
-        C: (K, n), d: (K,) linear rows C z <= d. m: the ball acts on z[:m].
-        mus: (S,) barrier weights.
-
-    Returns:
-        z: (n,) final iterate. dec: () final Newton decrement squared.
-    """
-    n = z.shape[0]
-    ball = jnp.arange(n) < m
-    floor = 2 * jnp.finfo(z.dtype).eps
-
-    def grad_hess(z, mu):
-        g, H = obj(z)
-        s = d - C @ z
-        x = jnp.where(ball, z, 0.0)
-        w = 1.0 - jnp.sum(x * x)
-        # Slacks within a few ulps of 0 are not trusted as positive.
-        ok = jnp.all(s > floor * (1.0 + jnp.abs(d))) & (w > floor)
-        s = jnp.where(s > 0, s, 1.0)
-        w = jnp.where(w > 0, w, 1.0)
-        grad = g / mu + C.T @ (1.0 / s) + 2.0 * x / w
-        hess = H / mu + (C.T / (s * s)) @ C + jnp.diag(jnp.where(ball, 2.0 / w, 0.0)) + 4.0 * jnp.outer(x, x) / (w * w)
-        return grad, hess, ok, s, x, w
-
-    def step(z, mu):
-        grad, hess, _, s, x, w = grad_hess(z, mu)
-        dz = -jnp.linalg.solve(hess, grad)
-        dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
-        ds = -C @ dz
-        neg = ds < 0
-        a_rows = jnp.min(jnp.where(neg, s / -jnp.where(neg, ds, -1.0), jnp.inf), initial=jnp.inf)
-        dx = jnp.where(ball, dz, 0.0)
-        xd, dd = jnp.dot(x, dx), jnp.dot(dx, dx)
-        den = xd + jnp.sqrt(xd * xd + dd * w)
-        a_ball = jnp.where(den > 0, w / jnp.where(den > 0, den, 1.0), jnp.inf)
-        a0 = jnp.minimum(1.0, 0.99 * jnp.minimum(a_rows, a_ball))
-        alphas = a0 * 0.5 ** jnp.arange(n_ls, dtype=z.dtype)
-
-        def slope(al):
-            g, _, ok, *_ = grad_hess(z + al * dz, mu)
-            return jnp.dot(g, dz), ok
-
-        slopes, feas = jax.vmap(slope)(alphas)
-        good = feas & (slopes <= 0)
-        # The largest descending step; else the smallest feasible one; else stay.
-        al = jnp.where(jnp.any(good), alphas[jnp.argmax(good)], jnp.where(feas[-1], alphas[-1], 0.0))
-        return z + al * dz, -jnp.dot(grad, dz)
-
-    z, decs = jax.lax.scan(step, z, mus)
-    return z, decs[-1]
-
-
-def _solve_ball(r, a, b, tol, outer, newton, mu_final, n_ls):
-    """Eq. (12) in unit-ball coordinates for any m, by a two-phase barrier.
-
-    Phase 1 minimises t over {a x - t <= b, |x| <= 1} (least violation t1).
-    Phase 2 minimises |x - r|^2 over {a x <= b + sigma, |x| <= 1}, started at
-    the phase-1 point, where sigma = 0 if t1 < -tol/4 and t1 + tol otherwise
-    (so that the start is strictly inside). A dummy row keeps M >= 1.
-
-    The result is then polished and certified (see ``_polish``).
-
-    Returns:
-        x: (m,) with |x| <= 1. converged: () bool, KKT-certified. steps: int,
-        Newton steps run.
-    """
-    m = r.shape[0]
-    dt = r.dtype
-    a = jnp.concatenate([a, jnp.eye(1, m, dtype=dt)])
-    b = jnp.concatenate([b, jnp.full(1, _B_HI, dt)])
-    mus = jnp.concatenate([jnp.repeat(jnp.geomspace(1.0, mu_final, outer), newton), jnp.full(newton, mu_final)]).astype(
-        dt
-    )
-
-    def lin(z):
-        return jnp.zeros_like(z).at[-1].set(1.0), jnp.zeros((z.shape[0],) * 2, dt)
-
-    z0 = jnp.concatenate([jnp.zeros(m, dt), (jnp.max(-b) + 1.0)[None]])
-    C1 = jnp.concatenate([a, -jnp.ones((a.shape[0], 1), dt)], axis=1)
-    z1, _ = _barrier_newton(z0, lin, C1, b, m, mus, n_ls)
-    x1, t1 = z1[:m], z1[m]
-
-    scale = _tol_scale(r)
-
-    def quad(x):
-        return 2.0 * (x - r) / scale, 2.0 * jnp.eye(m, dtype=dt) / scale
-
-    sigma = jnp.where(t1 < -0.25 * tol, 0.0, t1 + tol)
-    # Phase 1 ends close to the ball's boundary; shrinking towards the origin
-    # by half the smallest row slack keeps the rows strictly feasible and
-    # gives the ball a comparable slack, so phase 2 does not crawl.
-    theta = jnp.clip(0.5 * jnp.min(b + sigma - a @ x1), 0.0, 0.5)
-    x2, _ = _barrier_newton((1.0 - theta) * x1, quad, a, b + sigma, m, mus, n_ls)
-    x2 = jnp.where(jnp.isfinite(x2), x2, 0.0)
-    x2 = x2 / jnp.maximum(1.0, jnp.linalg.norm(x2))
-    xp, certified = _polish(r, a, b + sigma, x2, tol)
-    return jnp.where(certified, xp, x2), certified, 2 * mus.shape[0]
-
-
-def _polish(r, a, b, x, tol, taus=(1e-5, 1e-4, 1e-3, 1e-2)):
-    """Active-set polish of a barrier point, certified by the KKT conditions.
-
-    In float32 the barrier stalls a little inside the boundary (slacks cannot
-    shrink below a few ulps), which leaves errors near 1e-4. For each guess
-    S = {i : slack_i <= tau} this computes the exact projection of r onto
-    {a_S x = b_S} and onto {a_S x = b_S, |x| = 1} (closed form, through the
-    pseudo-inverse of a_S), and accepts the first that is feasible and has
-    multipliers >= 0 in r - x = a_S^T nu + kappa x, which makes it optimal.
-
-    Args:
-        r: (m,), a: (M, m), b: (M,), x: (m,) barrier point, tol: ().
-
-    Returns:
-        x: (m,) polished point (x itself if none certified). ok: () bool.
-    """
-    slack = b - a @ x
-
-    def candidates(tau):
-        S = slack <= tau
-        As = jnp.where(S[:, None], a, 0.0)
-        bs = jnp.where(S, b, 0.0)
-        P = jnp.linalg.pinv(As)  # (m, M)
-        x0 = P @ bs
-        y = (r - x0) - P @ (As @ (r - x0))  # r - x0 projected onto null(a_S)
-        ny = jnp.linalg.norm(y)
-        rho = jnp.sqrt(jnp.clip(1.0 - jnp.dot(x0, x0), 0.0))
-        x_ball = x0 + rho * y / jnp.where(ny > 0, ny, 1.0)
-        return jnp.stack([x0 + y, x_ball]), jnp.stack([As, As])
-
-    pts, As = jax.vmap(candidates)(jnp.asarray(taus, r.dtype))
-    pts, As = pts.reshape(-1, r.shape[0]), As.reshape(-1, *a.shape)
-    on_ball = jnp.tile(jnp.array([False, True]), len(taus))
-
-    def certify(xc, As, on_ball):
-        K = jnp.concatenate([As.T, jnp.where(on_ball, xc, 0.0)[:, None]], axis=1)
-        coef = jnp.linalg.pinv(K) @ (r - xc)
-        rel = tol / _tol_scale(r)
-        nx2 = jnp.dot(xc, xc)
-        ball_ok = jnp.where(on_ball, jnp.abs(nx2 - 1.0) <= 4 * rel, nx2 <= 1.0 + rel)
-        return (
-            ball_ok
-            & (jnp.linalg.norm(K @ coef - (r - xc)) <= 4 * tol)
-            & jnp.all(coef >= -4 * tol)
-            & (jnp.max(a @ xc - b) <= tol)
-            & jnp.all(jnp.isfinite(xc))
-        )
-
-    oks = jax.vmap(certify)(pts, As, on_ball)
-    xp = pts[jnp.argmax(oks)]
-    return xp / jnp.maximum(1.0, jnp.linalg.norm(xp)), jnp.any(oks)
-
-
-# ----------------------------------------------------------------------------
 # Public API.
 # ----------------------------------------------------------------------------
 
 
-def _report(u, a, b, h, zero, tol, converged, steps):
+def _report(u, a, b, h, zero, tol, converged):
     """Assemble a QPSolution for u in original units (a, b normalised, unclipped;
     tol in units of u)."""
     res = a @ u - b
@@ -504,51 +321,41 @@ def _report(u, a, b, h, zero, tol, converged, steps):
         violation=violation.astype(u.dtype),
         converged=jnp.asarray(converged),
         active=active,
-        iterations=jnp.asarray(steps, jnp.int32),
     )
 
 
 def solve(
-    u_ref: Float[ArrayLike, " m"],
-    G: Float[ArrayLike, "M m"],
+    u_ref: Float[ArrayLike, " 2"],
+    G: Float[ArrayLike, "M 2"],
     h: Float[ArrayLike, " M"],
     u_max: Float[ArrayLike, ""],
     *,
-    method: str = "auto",
     feas_tol: float | None = None,
     zero_row_tol: float | None = None,
-    outer: int | None = None,
-    newton: int = 4,
-    mu_final: float | None = None,
-    line_search: int = 12,
 ) -> QPSolution:
     """Solve Eq. (12) of MATH.md: min |u - u_ref|^2 s.t. G u <= h, |u| <= u_max.
 
     Pure JAX; jit it (keyword options are static Python values) and vmap it over
-    all four arguments. ``M`` may be 0 (``G`` of shape (0, m)). Computes in
-    the inputs' floating dtype. For m == 2 the answer is exact (candidate
-    enumeration, see ``_project_disk``); otherwise a fixed-length barrier
-    method with a KKT-certified polish (``converged``).
+    all four arguments. ``M`` may be 0 (``G`` of shape (0, 2)). Computes in
+    the inputs' floating dtype. The answer is exact (candidate enumeration, see
+    ``_project_disk``).
 
     Args:
-        u_ref: (m,) target input (``u_g`` in Eq. (12)).
-        G: (M, m) constraint rows (Eq. (11), one per obstacle).
+        u_ref: (2,) target input (``u_g`` in Eq. (12)).
+        G: (M, 2) constraint rows (Eq. (11), one per obstacle).
         h: (M,) right-hand sides.
         u_max: () ball radius (negative is treated as 0).
-        method: "auto" (exact enumeration if m == 2, barrier otherwise),
-            "exact" (m == 2 only) or "barrier".
         feas_tol: relative feasibility tolerance; rows may be violated by
-            ``feas_tol u_max`` (exact) or ``feas_tol (u_max + min(|u_ref|,
-            1e3 u_max))`` (barrier). Default 64 machine epsilons.
+            ``feas_tol u_max``. Default 64 machine epsilons.
         zero_row_tol: rows with max |G_ij| <= this are zero rows. Default
             sqrt of the dtype's smallest normal number.
-        outer, newton, mu_final, line_search: barrier schedule (``outer``
-            barrier weights from 1 to ``mu_final``, ``newton`` steps each, per
-            phase; ``line_search`` halvings per step). Defaults by dtype.
 
     Returns:
-        QPSolution with ``u`` of shape (m,); see the module docstring for the
+        QPSolution with ``u`` of shape (2,); see the module docstring for the
         meaning of ``feasible``, ``violation`` and the infeasible case.
+
+    Raises:
+        ValueError: the shapes do not match, or ``m != 2``.
 
     Non-finite input never gives NaN (see the comment in the body): a row with
     a NaN/inf in ``G`` or a NaN in ``h`` is left out and makes ``feasible``
@@ -559,17 +366,15 @@ def solve(
     r = jnp.asarray(u_ref, dt)
     G = jnp.asarray(G, dt)
     h = jnp.asarray(h, dt)
-    m = r.shape[0]
-    if G.ndim != 2 or G.shape[1] != m or h.shape != G.shape[:1]:
+    if r.ndim != 1 or G.ndim != 2 or G.shape[1] != r.shape[0] or h.shape != G.shape[:1]:
         raise ValueError(f"shapes u_ref {r.shape}, G {G.shape}, h {h.shape} do not match")
+    m = r.shape[0]
+    if m != 2:
+        raise ValueError(f"qcqp.solve handles a planar input only (m = 2); got u_ref of shape {r.shape}")
     fi = jnp.finfo(dt)
     eps = float(fi.eps)
     feas_tol = 64 * eps if feas_tol is None else feas_tol
     zero_row_tol = float(np.sqrt(fi.tiny)) if zero_row_tol is None else zero_row_tol
-    if method == "auto":
-        method = "exact" if m == 2 else "barrier"
-    if method == "exact" and m != 2:
-        raise ValueError("method='exact' needs m == 2")
 
     # Non-finite input (issue 8): the result is never NaN, and the flags say so.
     # A row with a non-finite entry of G or a NaN h cannot be checked: it is left
@@ -591,106 +396,10 @@ def solve(
     e1 = jnp.eye(1, m, dtype=dt)
     a_in = jnp.where(zero[:, None], e1, a)
     b_in = jnp.where(zero, _B_HI, jnp.clip(b / Rs, _B_LO, _B_HI))
-    r_in = r / Rs
-
-    if method == "exact":
-        # Every candidate near the disk is formed from a, b and r / |r| only,
-        # so its rounding does not grow with |u_ref|: tolerances are relative
-        # to u_max alone.
-        tol = 0.25 * feas_tol
-        x = _solve_disk(r_in, a_in, b_in, tol)
-        converged, steps = True, 0
-    elif method == "barrier":
-        tol = 0.25 * feas_tol * _tol_scale(r_in)
-        f32 = dt == jnp.float32
-        outer = (10 if f32 else 16) if outer is None else outer
-        mu_final = (1e-7 if f32 else 1e-13) if mu_final is None else mu_final
-        x, converged, steps = _solve_ball(r_in, a_in, b_in, tol, outer, newton, mu_final, line_search)
-    else:
-        raise ValueError(f"unknown method {method!r}")
+    # Every candidate near the disk is formed from a, b and r / |r| only, so its
+    # rounding does not grow with |u_ref|: tolerances are relative to u_max alone.
+    tol = 0.25 * feas_tol
+    x = _solve_disk(r / Rs, a_in, b_in, tol)
     u = jnp.where(big, Rs * x, 0.0)
-    sol = _report(u, a, b, h, zero, 4 * tol * R, converged, steps)
-    return sol._replace(feasible=sol.feasible & ~jnp.any(bad_row) & bound_ok,
-                        converged=sol.converged & ref_ok)
-
-
-# ----------------------------------------------------------------------------
-# PIQP cross-check (NumPy, CPU, not jittable).
-# ----------------------------------------------------------------------------
-
-
-def polygon_rows(u_max: float, n_poly: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows (n_poly, 2) and offsets (n_poly,) of the regular n_poly-gon inscribed
-    in the circle of radius u_max (vertices on the circle). Its inradius is
-    ``u_max cos(pi / n_poly)``."""
-    theta = 2 * np.pi * (np.arange(n_poly) + 0.5) / n_poly
-    return np.stack([np.cos(theta), np.sin(theta)], 1), np.full(n_poly, u_max * np.cos(np.pi / n_poly))
-
-
-def _piqp_qp(P, c, Gq, hq, eps):
-    import piqp
-
-    solver = piqp.DenseSolver()
-    solver.settings.verbose = False
-    solver.settings.eps_abs = eps
-    solver.settings.eps_rel = eps
-    solver.setup(P=np.asfortranarray(P), c=c, G=np.asfortranarray(Gq), h_u=hq)
-    status = solver.solve()
-    return status, np.array(solver.result.x)
-
-
-def solve_piqp(u_ref, G, h, u_max, n_poly: int = 64, eps: float = 1e-9) -> QPSolution:
-    """Eq. (12) through PIQP's dense solver, with the ball |u| <= u_max replaced
-    by the inscribed regular ``n_poly``-gon (see ``polygon_rows``). m = 2 only.
-
-    Same conventions as ``solve`` (normalised rows, zero rows, least-violating
-    answer when infeasible, computed as a phase-1 LP then a relaxed QP), in
-    float64 NumPy. Not jittable; one problem per call.
-
-    Args:
-        u_ref: (2,). G: (M, 2). h: (M,). u_max: scalar.
-
-    Returns:
-        QPSolution of NumPy values (``converged`` is PIQP's status).
-    """
-    import piqp
-
-    r = np.asarray(u_ref, np.float64)
-    G = np.asarray(G, np.float64).reshape(-1, r.size)
-    h = np.asarray(h, np.float64).reshape(-1)
-    if r.size != 2:
-        raise ValueError("solve_piqp handles m == 2 only")
-    R = max(float(u_max), 0.0)
-    scale = np.max(np.abs(G), axis=1, initial=0.0)
-    zero = scale <= np.sqrt(np.finfo(np.float64).tiny)
-    s = np.where(zero, 1.0, scale)
-    Gs, hs = G / s[:, None], h / s
-    n = np.where(zero, 1.0, np.linalg.norm(Gs, axis=1))
-    a, b = Gs / n[:, None], hs / n
-    Pa, Pb = polygon_rows(R, n_poly)
-    an, bn = a[~zero], b[~zero]
-    Gq = np.concatenate([an, Pa])
-    status, u = _piqp_qp(2 * np.eye(2), -2 * r, Gq, np.concatenate([bn, Pb]), eps)
-    solved = status == piqp.PIQP_SOLVED
-    if not solved:
-        # Phase 1: min t s.t. a u - t <= b, polygon; then project onto b + t*.
-        Gt = np.block([[an, -np.ones((len(an), 1))], [Pa, np.zeros((n_poly, 1))]])
-        P1 = np.diag([1e-9, 1e-9, 0.0])
-        st1, z = _piqp_qp(P1, np.array([0.0, 0.0, 1.0]), Gt, np.concatenate([bn, Pb]), eps)
-        t = z[2]
-        status, u = _piqp_qp(2 * np.eye(2), -2 * r, Gq, np.concatenate([bn + t + 1e-7 * (1 + R), Pb]), eps)
-        if status != piqp.PIQP_SOLVED:
-            u = z[:2]
-        solved = st1 == piqp.PIQP_SOLVED
-    res = a @ u - b
-    v_rows = np.max(np.where(zero, -np.inf, res), initial=-np.inf)
-    v_zero = np.max(np.where(zero, -h, -np.inf), initial=-np.inf)
-    tol = 1e-6 * (R + np.linalg.norm(r))
-    return QPSolution(
-        u=u,
-        feasible=np.bool_((v_rows <= tol) and np.all(h[zero] >= 0)),
-        violation=np.float64(max(0.0, v_rows, v_zero)),
-        converged=np.bool_(solved),
-        active=~zero & (res >= max(v_rows, 0.0) - tol),
-        iterations=np.int32(0),
-    )
+    sol = _report(u, a, b, h, zero, 4 * tol * R, ref_ok)
+    return sol._replace(feasible=sol.feasible & ~jnp.any(bad_row) & bound_ok)
