@@ -27,7 +27,7 @@ import numpy as np
 
 
 def configs(model: str, B: int, vary: str, budget: float):
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
 
     out = []
     for b in range(B):

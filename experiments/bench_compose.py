@@ -58,7 +58,7 @@ def _time_all(fns: dict, n: int, rounds: int = 10, warmup: int = 20) -> dict[str
 
 
 def _untrained(kind: str, width: float, height: float, velocity):
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.primitive.core import Primitive
 
     cfg = C.TrainConfig()
@@ -116,7 +116,7 @@ def main(argv=None) -> dict:
     def gp_only(d, p, e):
         c = eqx.combine(d, static)
         x = Cm.to_element_frame(p, e, grp.heading)
-        return Cm._value_policy(c.groups[0].primitive, x), Cm._value_policy(c.goal, p[None])
+        return c.groups[0].primitive.model.value_policy(x), c.goal.model.value_policy(p[None])
 
     f_qp = jax.jit(lambda u, G, h: qcqp.solve(u, G, h, 1.0).u)
     orc = make_oracle(scene, c=1.0)

@@ -44,7 +44,7 @@ class _Stop(Exception):
 def _cfg(learner: str, seed: int):
     from omegaconf import OmegaConf
 
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
 
     cfg = C.TrainConfig()
     cfg.seed, cfg.discount, cfg.progress, cfg.figures = seed, 0.1, False, False
@@ -67,9 +67,9 @@ def _evaluator(cfg):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.reference import exact as ref
-    from hjb_jax.learn.diagnostics import compare
+    from hjb_jax.reference.exact import metrics as compare
 
     shape = C.build_shape(cfg.element)
     fn, _ = ref.reference(shape, np.zeros(2), cfg.cost.q, cfg.discount)
@@ -92,7 +92,7 @@ def run_hjb(learner: str, seed: int, cap: float, n_envs: int | None = None) -> d
     """
     import jax.numpy as jnp
 
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.learn.train import train
     from hjb_jax.learn.rules import Task
 
@@ -134,7 +134,7 @@ def run_ppo(learner: str, seed: int, cap: float) -> dict:
     Their clocks include compilation (brax compiles inside ``ppo.train``; the time of
     each evaluation point runs from the ``train`` call), so ``compile_seconds`` is NaN.
     """
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.baselines import train_baseline
 
     cfg = _cfg(learner, seed)

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.element import env as envlib
     from hjb_jax.models.gp import GPModel, disc_base_points
     from hjb_jax.learn.rules import Task

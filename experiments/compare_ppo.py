@@ -72,7 +72,7 @@ def compose_cfg(overrides: list[str]):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.cli import CONF_DIR
     from hjb_jax.cli.train import _register
 

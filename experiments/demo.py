@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def train(name: str, element: str, out: Path, small: bool) -> dict:
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.runs.pipeline import run
 
     cfg = C.TrainConfig()

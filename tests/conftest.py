@@ -20,7 +20,7 @@ os.environ.pop("HJB_JAX_CACHE", None)
 @pytest.fixture(scope="session")
 def small_cfg():
     """The default GP with half the default data (20,000 transitions): CI-sized."""
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
 
     def make(**over):
         cfg = C.TrainConfig()

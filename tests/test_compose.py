@@ -1,7 +1,7 @@
 """The composer (Eq. (11)-(12) of MATH.md), frames, gating, scenarios and the oracle.
 
-Primitives here are *exact*: a real ``Primitive`` whose model returns the
-closed-form V and u* of MATH.md section 4 (Eq. (8) static, Eq. (9) moving), so
+Primitives here are *exact* (``hjb_jax.primitive.exact``): a real ``Primitive`` whose
+model returns the closed-form V and u* of MATH.md section 4 (Eq. (8) static, Eq. (9) moving), so
 that forward invariance of the safe set is a theorem the closed loop must
 reproduce, not a property of a fit.
 """
@@ -21,69 +21,39 @@ import numpy as np
 import pytest
 
 from hjb_jax.compose import composer as Cm
-from hjb_jax.reference import exact as ref
-from hjb_jax.scenarios import street as S
 from hjb_jax.compose.oracle import make_oracle
 from hjb_jax.element.cost import Cost
-from hjb_jax.element.geometry import make_shape
-from hjb_jax.primitive.core import Primitive
+from hjb_jax.element.geometry import Circle, Rectangle
+from hjb_jax.models.base import ValueModel
+from hjb_jax.primitive.exact import exact_primitive
+from hjb_jax.reference import exact as ref
+from hjb_jax.scenarios import street as S
 
 CAR_V = (0.8, 0.0)
 step = jax.jit(Cm.compose_step)
 
 
-class ExactModel(eqx.Module):
-    """V and u* of Eq. (8) (static) or Eq. (9) (moving, lambda = 0)."""
-
-    shape: eqx.Module
-    velocity: jax.Array
-    q: jax.Array
-    discount: jax.Array
-    static_element: bool = eqx.field(static=True, default=True)
-
-    def _vu(self, x):
-        if self.static_element:
-            return ref.exact_static(self.shape, self.q, self.discount, x)
-        return ref.exact_moving(self.shape, self.velocity, self.q, x)
-
-    def value(self, x):
-        return self._vu(x)[0]
-
-    def policy(self, x):
-        return self._vu(x)[1]
-
-
-class ConstModel(eqx.Module):
+class ConstModel(ValueModel):
     """A broken "learned" model: constant V (possibly negative) and u*."""
 
     V: float
     u: tuple
 
-    def value(self, x):
-        return jnp.full(x.shape[:1], self.V, jnp.float32)
+    def value1(self, x):
+        return jnp.asarray(self.V, jnp.float32)
 
-    def policy(self, x):
-        return jnp.broadcast_to(jnp.asarray(self.u, jnp.float32), x.shape)
-
-
-def exact_primitive(width, height, velocity=(0.0, 0.0), q=0.5, discount=0.0, domain_radius=5.5,
-                    kind="element"):
-    shape = make_shape("rectangle", width=width, height=height)
-    v = jnp.asarray(velocity, jnp.float32)
-    model = ExactModel(shape, v, jnp.float32(q), jnp.float32(discount),
-                       static_element=not np.any(np.asarray(velocity)))
-    return Primitive(model=model, shape=shape, velocity=v, cost=Cost(q), discount=jnp.float32(discount),
-                     domain_radius=jnp.float32(domain_radius), u_max=jnp.float32(1.0), kind=kind)
+    def policy1(self, x):
+        return jnp.asarray(self.u, jnp.float32)
 
 
 @pytest.fixture(scope="module")
 def car():
-    return exact_primitive(4.0, 2.0, CAR_V, kind="obstacle")
+    return exact_primitive(Rectangle(4.0, 2.0), CAR_V, kind="obstacle")
 
 
 @pytest.fixture(scope="module")
 def goal():
-    return exact_primitive(2.0, 2.0, kind="goal")
+    return exact_primitive(Rectangle(2.0, 2.0), kind="goal")
 
 
 def goal_spec(goal, at=(0.0, 10.0)):
@@ -93,6 +63,44 @@ def goal_spec(goal, at=(0.0, 10.0)):
 def car_spec(car, at=(0.0, 0.0), direction=1, c=None):
     return Cm.ElementSpec(car, position=at, heading=0.0 if direction == 1 else math.pi,
                           velocity=(direction * 0.8, 0.0), c=c)
+
+
+# ----------------------------------------------------------------------------- exact primitives
+def test_exact_primitive_is_the_reference_and_compiles_once(car, goal):
+    """hjb_jax.primitive.exact: V, u* are the MATH.md section 4 formulas picked by ``method``,
+    grad V = -u* agrees with jax.grad of V, and composers built from exact primitives of other
+    sizes and speeds reuse one compiled ``compose_step``."""
+    x = jnp.asarray([[3.0, 0.5], [-4.0, -1.5], [0.5, 2.5], [0.0, 0.0]])  # the last is inside
+    assert car.model.method == "exact_moving" and goal.model.method == "exact_static"
+    V, u = car.model.value_policy(x)
+    Vr, ur = ref.exact_moving(Rectangle(4.0, 2.0), jnp.asarray(CAR_V), 0.5, x)
+    np.testing.assert_allclose(V, Vr, rtol=1e-6)
+    np.testing.assert_allclose(u, ur, rtol=1e-6, atol=1e-7)
+    assert float(V[3]) == 0.0 and np.all(np.asarray(u[3]) == 0.0)
+    g = jax.grad(lambda y: jnp.sum(car.value(y)))(x[:3])
+    np.testing.assert_allclose(car.grad_value(x[:3]), g, rtol=1e-4, atol=1e-5)
+    disc = exact_primitive(Circle(1.0), discount=0.2)  # static with a discount: Eq. (8)
+    np.testing.assert_allclose(disc.value(x), ref.exact_static(Circle(1.0), 0.5, 0.2, x)[0], rtol=1e-6)
+    both = exact_primitive(Rectangle(1.0, 1.0), (0.5, 0.0), discount=0.1)
+    assert both.model.method == "semi_analytic" and float(both.discount) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="discount == 0"):
+        exact_primitive(Rectangle(1.0, 1.0), (0.5, 0.0), discount=0.1, method="exact_moving")
+    with pytest.raises(ValueError, match="q must be > 0"):
+        exact_primitive(Rectangle(1.0, 1.0), q=0.0)
+
+    traces = []
+
+    @jax.jit
+    def f(comp, agent, cars):
+        traces.append(1)
+        return Cm.compose_step(comp, agent, cars)
+
+    for w, speed in ((4.0, 0.8), (2.0, 0.3)):
+        other = exact_primitive(Rectangle(w, 1.0), (speed, 0.0), kind="obstacle")
+        comp = Cm.make_composer([goal_spec(goal), Cm.ElementSpec(other, velocity=(speed, 0.0))])
+        u, info = f(comp, jnp.asarray([0.0, -2.5]), jnp.zeros((1, 2)))
+        assert bool(info.active[0]) and np.isfinite(np.asarray(u)).all()
+    assert len(traces) == 1
 
 
 # ----------------------------------------------------------------------------- Eq. (10)-(11)
@@ -248,9 +256,9 @@ def test_vmap_over_scenes_equals_loop(car, goal):
                                        atol=1e-5)
 
 
-def test_cached_gp_equals_the_model():
-    """The composer's GPMean (precomputed K^{-1} mu, expanded distances) gives the
-    GPModel's V and u* to float32 rounding."""
+def test_prepared_gp_equals_the_model():
+    """The composer's form of a GP (``GPModel.prepared``: K^{-1} mu formed once) gives the
+    GPModel's V and u* to float32 rounding, and the composer uses it."""
     from hjb_jax.models.gp import GPModel, disc_base_points
 
     base = disc_base_points(6.5, 0.5)
@@ -259,10 +267,15 @@ def test_cached_gp_equals_the_model():
     m = GPModel(base, 0.75, mu_v=r + 0.3 * jnp.sin(b[:, 0]),
                 mu_u=-b / jnp.maximum(r, 0.5)[:, None] + 0.2 * jnp.cos(b[:, ::-1]))
     x = jax.random.uniform(jax.random.PRNGKey(0), (64, 2), minval=-6.0, maxval=6.0)
-    V, u = Cm.GPMean.of(m).value_policy(x)
+    prepared = m.prepared()
+    assert type(prepared).__name__ == "GPWeights"
+    V, u = prepared.value_policy(x)
     scale = float(jnp.max(jnp.abs(m.value(x))))
-    np.testing.assert_allclose(V, m.value(x), atol=1e-4 * scale)
-    np.testing.assert_allclose(u, m.policy(x), atol=1e-4 * float(jnp.max(jnp.abs(m.policy(x)))))
+    np.testing.assert_allclose(V, m.value(x), atol=1e-5 * scale)
+    np.testing.assert_allclose(u, m.policy(x), atol=1e-5 * float(jnp.max(jnp.abs(m.policy(x)))))
+    # The rows of Eq. (11) come from the kernel weights, not from a second GP evaluator.
+    vr, ur = jax.vmap(jax.grad(lambda xi: prepared.value1(xi)))(x), jax.vmap(jax.grad(m.value1))(x)
+    np.testing.assert_allclose(vr, ur, atol=1e-4 * float(jnp.max(jnp.abs(ur))))
 
 
 # ----------------------------------------------------------------------------- validation
@@ -324,7 +337,7 @@ def test_street_crossing_oracle_and_exact_composer(car, goal):
 
 
 def test_scenario_config_errors():
-    from hjb_jax.config.schema import ConfigError
+    from hjb_jax.checks import ConfigError
 
     with pytest.raises(ConfigError, match="lane_direction"):
         S.street_scene(S.StreetCrossing(lane_direction=[1]))

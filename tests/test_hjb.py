@@ -10,7 +10,8 @@ from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.dynamics import ElementDynamics
 from hjb_jax.element.env import EnvParams, Transition, flatten, rollout_explore
-from hjb_jax.learn.hjb import LossWeights, advantages, branch_report, hjb_loss
+from hjb_jax.learn.diagnostics import branch_report
+from hjb_jax.learn.hjb import LossWeights, advantages, hjb_loss
 from hjb_jax.models.base import ValueModel
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.reference import exact as ref
 from hjb_jax.learn.train import train
 from hjb_jax.learn.rules import Task

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.element import env as envlib
 from hjb_jax.element import geometry
 from hjb_jax.baselines.task import default_exit_penalty
@@ -169,7 +169,6 @@ def test_short_brax_ppo_run_improves_its_return(short_run):
 
 def test_ppo_primitive_round_trip(short_run):
     from hjb_jax import load_primitive
-    from hjb_jax.compose.composer import _value_policy
     from hjb_jax.models.ppo import PPOModel
     from hjb_jax.primitive.core import Primitive, save_primitive
 
@@ -180,7 +179,7 @@ def test_ppo_primitive_round_trip(short_run):
     g = prim.grad_value(x)
     assert g.shape == (128, 2) and bool(jnp.all(jnp.isfinite(g)))
     assert float(jnp.max(jnp.linalg.norm(prim.policy(x), axis=-1))) <= 1.0 + 1e-6
-    V, u = _value_policy(prim, x)
+    V, u = prim.model.value_policy(x)
     np.testing.assert_array_equal(V, prim.value(x))
     np.testing.assert_array_equal(u, prim.policy(x))
     again = load_primitive(save_primitive(out / "copy", Primitive(**{k: getattr(prim, k) for k in (

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.runs.checkpoint import CheckpointError, latest_meta, load_train_state, save_train_state
 from hjb_jax.primitive.core import load_primitive
 from hjb_jax.learn.train import TrainingDiverged, TrainState

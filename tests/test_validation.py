@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from hjb_jax.compose import composer as Cm
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.qcqp import exact as qcqp
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.geometry import make_shape

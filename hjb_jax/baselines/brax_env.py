@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from hjb_jax.element import env as envlib
 from hjb_jax.baselines.task import action_to_input, default_exit_penalty, env_step
+from hjb_jax.element import env as envlib
 
 __all__ = ["ElementBraxEnv", "action_to_input", "default_exit_penalty", "env_step"]
 

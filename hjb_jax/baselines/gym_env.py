@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax.element import env as envlib
 from hjb_jax.baselines.task import default_exit_penalty, env_step
+from hjb_jax.element import env as envlib
 
 ENV_ID = "hjb_jax/Element-v0"
 
@@ -44,7 +44,7 @@ def make_params(kind="rectangle", width=4.0, height=2.0, radius=1.0, vertices=No
                 q=0.5, r=1.0, dt=0.1, max_steps=100, domain_radius=5.5, u_max=1.0, near_fraction=0.0,
                 near_band=1.0) -> envlib.EnvParams:
     """``EnvParams`` of an element task (``u_bound = u_max``); raises ``ConfigError`` on bad input."""
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
 
     e = C.ElementConfig(kind=kind, width=width, height=height, radius=radius, vertices=vertices,
                         velocity=list(velocity))

@@ -23,7 +23,7 @@ import time
 import jax
 import numpy as np
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.element import env as envlib
 from hjb_jax.models.ppo import PPOModel
 
@@ -57,41 +57,26 @@ def export_brax(params, u_max: float, reward_scaling: float, activation: str,
     return PPOModel(mean, std, vw, vb, pw, pb, u_max, reward_scaling, activation, "tanh")
 
 
-def reference_on_grid(cfg: C.TrainConfig, shape):
-    """``(grid, V_ref, u_ref)`` on the evaluation disc, or ``None`` (no exact reference)."""
-    from hjb_jax.reference import exact as ref
-
-    if cfg.reference == "none" or float(cfg.cost.q) <= 0 or float(cfg.cost.r) != 1.0:
-        return None
-    fn, _ = ref.reference(shape, np.asarray(cfg.element.velocity, float), float(cfg.cost.q),
-                          float(cfg.discount), method=cfg.reference)
-    grid = ref.evaluation_grid(shape, cfg.env.eval_radius, spacing=0.1)
-    Vr, ur = fn(grid)
-    return grid, Vr, ur
-
-
 def checkpoint_metrics(model, refgrid) -> dict[str, float]:
     """Policy cosine / vector error and V error of ``model`` on the reference grid."""
-    from hjb_jax.learn.diagnostics import compare
+    from hjb_jax.reference.exact import metrics
 
     if refgrid is None:
         return {}
     grid, Vr, ur = refgrid
-    m = compare(model.value(grid), model.policy(grid), Vr, ur)
+    m = metrics(model.value(grid), model.policy(grid), Vr, ur)
     return {k: float(m[k]) for k in ("policy_cosine", "policy_rel_error", "value_rel_rmse")}
 
 
-def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, progress: bool = True,
-              refgrid=None):
+def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, progress: bool = True):
     """Train brax PPO on the element task; returns ``(PPOModel, history)``.
 
     Args:
         cfg: the run configuration (``cfg.trainer.ppo`` holds brax's arguments).
         env_params: the element task with ``u_bound = u_max``.
-        shape: the element shape, for the checkpoint reference (default: ``env_params.shape``).
         progress: print one line per brax evaluation point.
-        refgrid: ``(grid, V_ref, u_ref)`` for the checkpoint metrics (default: computed
-            from ``cfg`` when an exact reference exists).
+        refgrid: ``(grid, V_ref, u_ref)`` for the checkpoint metrics, or ``None`` (no
+            reference: ``hjb_jax.reference.choice.Reference.on_grid``).
 
     Returns:
         ``(model, hist)``; ``hist`` has ``train_seconds``, ``env_steps`` and arrays per
@@ -106,8 +91,6 @@ def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, prog
 
     C.validate_ppo(cfg.trainer.ppo)
     p = cfg.trainer.ppo
-    shape = env_params.shape if shape is None else shape
-    refgrid = reference_on_grid(cfg, shape) if refgrid is None else refgrid
     env = ElementBraxEnv(env_params, p.exit_penalty, float(cfg.discount))
     factory = functools.partial(ppo_networks.make_ppo_networks,
                                 policy_hidden_layer_sizes=tuple(p.policy_hidden),

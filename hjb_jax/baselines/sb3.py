@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.element import env as envlib
 from hjb_jax.models.ppo import PPOModel
 
@@ -53,21 +53,19 @@ def gym_kwargs(cfg: C.TrainConfig, env_params: envlib.EnvParams) -> dict:
             "exit_penalty": cfg.trainer.ppo.exit_penalty}
 
 
-def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, shape=None, progress: bool = True):
+def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, progress: bool = True):
     """Train SB3 PPO; returns ``(PPOModel, history)`` like ``hjb_jax.baselines.ppo.train_ppo``."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from hjb_jax.baselines.ppo import checkpoint_metrics, discounting, reference_on_grid
     from hjb_jax.baselines.gym_env import ElementGymEnv
+    from hjb_jax.baselines.ppo import checkpoint_metrics, discounting
 
     p = C.validate_ppo(cfg.trainer.ppo, sb3=True)
     if cfg.element.kind == "random_polygon":
         raise C.ConfigError("trainer.rule = sb3_ppo supports element.kind rectangle, circle or polygon")
-    shape = env_params.shape if shape is None else shape
-    refgrid = reference_on_grid(cfg, shape)
     torch.manual_seed(cfg.seed)
     venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=gym_kwargs(cfg, env_params))
     n_batch = p.num_envs * p.unroll_length

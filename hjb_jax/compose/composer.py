@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import equinox as eqx
@@ -39,169 +38,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from hjb_jax.qcqp import exact as qcqp
-from hjb_jax.models.gp import GPModel
+from hjb_jax.compose.frames import pull_back, rot, to_element_frame
+from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.primitive.core import Primitive
+from hjb_jax.qcqp import exact as qcqp
 
-__all__ = [
-    "ComposeInfo",
-    "Composer",
-    "ElementSpec",
-    "ObstacleGroup",
-    "cbf_row",
-    "compose_step",
-    "make_composer",
-    "pull_back",
-    "rot",
-    "to_element_frame",
-]
-
-
-# ----------------------------------------------------------------------------- frames
-def rot(theta: Float[ArrayLike, ...]) -> Float[Array, "... 2 2"]:
-    """Rotation matrices ``Rot(theta)``: shape ``theta.shape + (2, 2)``."""
-    theta = jnp.asarray(theta, jnp.float32)
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
-
-
-def to_element_frame(agent_pos: Float[ArrayLike, " 2"], positions: Float[ArrayLike, "n 2"],
-                     heading: Float[ArrayLike, " n"]) -> Float[Array, "n 2"]:
-    """``x_j = Rot(theta_j)^T (p_agent - p_j)`` for each element: (n, 2)."""
-    R = rot(heading)
-    d = jnp.asarray(agent_pos) - jnp.asarray(positions)
-    return jnp.einsum("nji,nj->ni", R, d)
-
-
-def pull_back(x: Float[Array, " 2"], radius: Float[ArrayLike, ""]) -> Float[Array, " 2"]:
-    """``x`` moved onto the disc ``|x| <= radius`` along its own ray (MATH.md section 6)."""
-    n = jnp.linalg.norm(x)
-    return x * jnp.minimum(1.0, radius / jnp.maximum(n, 1e-12))
-
-
-# ----------------------------------------------------------------------------- scene spec
-def _vec2(name: str, value) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair of numbers (got {value!r})") from None
-    if v.shape != (2,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be a finite pair [x, y] (got {value!r})")
-    return v
-
-
-@dataclass(frozen=True)
-class ElementSpec:
-    """One element of a scene; validated on construction (plain Python, not a pytree).
-
-    Attributes:
-        primitive: the trained element (its frame, motion, cost and domain).
-        position: (2,) world position ``p_j`` (initial position, for moving elements).
-        heading: ``theta_j`` in radians: the primitive's frame in the world.
-        velocity: (2,) constant world-frame velocity. It must equal
-            ``Rot(theta_j) primitive.velocity`` within ``tol`` (a primitive is used
-            only with the motion it was trained on, MATH.md section 6).
-        role: ``"goal"`` or ``"obstacle"``.
-        c: optional CBF rate of this obstacle (overrides the composer's ``c``).
-        name: label used in error messages.
-        tol: velocity tolerance, absolute plus relative to the speed.
-    """
-
-    primitive: Primitive
-    position: tuple = (0.0, 0.0)
-    heading: float = 0.0
-    velocity: tuple = (0.0, 0.0)
-    role: str = "obstacle"
-    c: float | None = None
-    name: str = ""
-    tol: float = 1e-3
-
-    def __post_init__(self):
-        label = self.name or self.role
-        if self.role not in ("goal", "obstacle"):
-            raise ValueError(f"element '{label}': role must be 'goal' or 'obstacle' (got {self.role!r})")
-        for f in ("velocity", "value", "policy", "domain_radius", "cost", "discount"):
-            if not hasattr(self.primitive, f):
-                raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
-                                 f"(missing {f!r}; got {type(self.primitive).__name__})")
-        pos = _vec2(f"element '{label}': position", self.position)
-        vel = _vec2(f"element '{label}': velocity", self.velocity)
-        th = float(self.heading)
-        if not math.isfinite(th):
-            raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
-        if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
-            raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
-        object.__setattr__(self, "position", tuple(pos.tolist()))
-        object.__setattr__(self, "velocity", tuple(vel.tolist()))
-        object.__setattr__(self, "heading", th)
-        trained = np.round(np.asarray(self.primitive.velocity, dtype=float), 6)
-        c, s = math.cos(th), math.sin(th)
-        local = np.array([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])  # Rot^T v
-        err = float(np.linalg.norm(local - trained))
-        if err > self.tol * (1.0 + float(np.linalg.norm(trained))):
-            hint = ""
-            sp_w, sp_t = float(np.linalg.norm(vel)), float(np.linalg.norm(trained))
-            if sp_t > 0 and abs(sp_w - sp_t) <= self.tol * (1.0 + sp_t):
-                want = math.atan2(vel[1], vel[0]) - math.atan2(trained[1], trained[0])
-                want = want % (2 * math.pi)
-                want = want - 2 * math.pi if want > math.pi + 1e-9 else want
-                hint = f"; heading={want:.6g} would match"
-            elif sp_t != sp_w:
-                hint = f"; speeds differ ({sp_w:g} vs {sp_t:g}): train a primitive for this motion"
-            raise ValueError(
-                f"element '{label}': world velocity {vel.tolist()} seen in the element frame "
-                f"(heading {th:g} rad) is {(np.round(local, 6) + 0.0).tolist()}, but its primitive was "
-                f"trained moving at {trained.tolist()}{hint}")
-
-
-# ----------------------------------------------------------------------------- composer pytree
-class GPMean(eqx.Module):
-    """A GP primitive's posterior mean, Eq. (7), with ``K^{-1} mu`` precomputed.
-
-    Same ``value``/``policy`` as :class:`hjb_jax.models.gp.GPModel` up to float
-    rounding, but faster: the composer evaluates every obstacle every control
-    step. The (n, n) products ``K^{-1} mu`` are done once, V and u* share one
-    kernel evaluation, and squared distances are expanded as
-    ``|x|^2 + |b|^2 - 2 x.b`` (a matrix product; clipped at 0), which XLA runs
-    about twice as fast on CPU as the broadcast difference.
-    """
-
-    base: Float[Array, "n 2"]
-    lengthscale: Float[Array, ""]
-    alpha: Float[Array, "n 3"]  # columns: K^{-1} mu_V, K^{-1} mu_u
-    base_sq: Float[Array, " n"]
-
-    @classmethod
-    def of(cls, m: GPModel) -> GPMean:
-        alpha = m.kinv @ jnp.concatenate([m.mu_v[:, None], m.mu_u], axis=1)
-        return cls(m.base, m.lengthscale, alpha, jnp.sum(m.base * m.base, axis=1))
-
-    def value_policy(self, x: Float[Array, "N 2"]) -> tuple[Float[Array, " N"], Float[Array, "N 2"]]:
-        """``(V, u*)`` from one kernel evaluation."""
-        d2 = jnp.sum(x * x, axis=1)[:, None] + self.base_sq[None, :] - 2.0 * (x @ self.base.T)
-        k = jnp.exp(-0.5 * jnp.maximum(d2, 0.0) / self.lengthscale**2)
-        out = k @ self.alpha
-        return out[:, 0], out[:, 1:]
-
-    def value(self, x: Float[Array, "N 2"]) -> Float[Array, " N"]:
-        return self.value_policy(x)[0]
-
-    def policy(self, x: Float[Array, "N 2"]) -> Float[Array, "N 2"]:
-        return self.value_policy(x)[1]
-
-
-def _value_policy(prim: Primitive, x: Float[Array, "N 2"]):
-    """``(V (N,), u* (N, 2))``, sharing the kernel evaluation when the model allows it."""
-    if hasattr(prim.model, "value_policy"):
-        return prim.model.value_policy(x)
-    return prim.value(x), prim.policy(x)
+__all__ = ["ComposeInfo", "Composer", "ObstacleGroup", "cbf_row", "compose_step", "make_composer"]
 
 
 def _deployable(prim: Primitive) -> Primitive:
-    """``prim`` with a GP model replaced by its cached :class:`GPMean` (others unchanged)."""
-    if isinstance(prim.model, GPModel):
-        return eqx.tree_at(lambda t: t.model, prim, GPMean.of(prim.model))
-    return prim
+    """``prim`` with its model in the form fastest to evaluate every step (``ValueModel.prepared``)."""
+    return eqx.tree_at(lambda t: t.model, prim, prim.model.prepared())
 
 
 class ObstacleGroup(eqx.Module):
@@ -424,7 +271,7 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
         idx = np.asarray(grp.index)
         prim = grp.primitive
         x = to_element_frame(agent_pos, pos[idx], grp.heading)  # (n, 2)
-        V, us = _value_policy(prim, x)
+        V, us = prim.model.value_policy(x)
         a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
                               composer.sign)
         a = jnp.einsum("nij,nj->ni", rot(grp.heading), a_loc)
@@ -440,7 +287,7 @@ def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
     gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
     xg = to_element_frame(agent_pos, gp[None], composer.goal_heading[None])[0]
     xg = pull_back(xg, composer.pullback * composer.goal.domain_radius)
-    u_goal = rot(composer.goal_heading) @ _value_policy(composer.goal, xg[None])[1][0]
+    u_goal = rot(composer.goal_heading) @ composer.goal.model.value_policy(xg[None])[1][0]
     u_goal = jnp.where(jnp.all(jnp.isfinite(u_goal)), u_goal, 0.0)
     sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,

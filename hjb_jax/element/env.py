@@ -106,10 +106,11 @@ class Transition(NamedTuple):
 _F32 = jnp.float32
 
 
-def _disc(key, radius, n):
+def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
+    """Points uniform in the disc ``|p| <= radius``: shape ``shape + (2,)`` (exploration inputs, start states)."""
     k1, k2 = jax.random.split(key)
-    r = radius * jnp.sqrt(jax.random.uniform(k1, (n,), _F32))
-    th = jax.random.uniform(k2, (n,), _F32, maxval=2 * jnp.pi)
+    r = radius * jnp.sqrt(jax.random.uniform(k1, shape, _F32))
+    th = jax.random.uniform(k2, shape, _F32, maxval=2 * jnp.pi)
     return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
@@ -120,7 +121,7 @@ def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Flo
     the band ``0 < d < near_band`` intersected with the disc.
     """
     k1, k2 = jax.random.split(key)
-    cand = _disc(k1, params.domain_radius, n_tries)
+    cand = uniform_ball(k1, params.domain_radius, (n_tries,))
     d = params.shape.sdf(cand)
     near = jax.random.uniform(k2, (), _F32) < params.near_fraction
     ok = (d > 0.0) & (~near | (d < params.near_band))
@@ -179,14 +180,6 @@ def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
     done = tr.terminated | tr.truncated
     out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt._replace(key=key))
     return out._replace(key=key), tr
-
-
-def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
-    """Inputs uniform in the disc ``|u| <= radius`` (the default exploration policy)."""
-    k1, k2 = jax.random.split(key)
-    r = radius * jnp.sqrt(jax.random.uniform(k1, shape, _F32))
-    th = jax.random.uniform(k2, shape, _F32, maxval=2 * jnp.pi)
-    return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
 def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: int,

@@ -1,12 +1,15 @@
-"""Evaluation of a learned primitive (issue: element learner, point 10).
+"""Model-free diagnostics of a candidate V and u*: they read transitions and closed-loop rollouts only.
 
-- V relative RMSE and policy cosine / vector error against a reference on a
-  dense grid inside the evaluation disc and outside the element;
 - the HJB residual of Eq. (6) on held-out transitions;
-- Monte-Carlo closed-loop cost of the greedy policy (used by ``hjb.branch_report``).
+- the Monte-Carlo closed-loop cost of the greedy policy;
+- ``branch_report``: the candidate held against the maximal-subsolution characterisation.
+
+Errors against an exact reference are ``hjb_jax.reference.exact.metrics``.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -14,18 +17,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from hjb_jax.element import env as envlib
-from hjb_jax.reference import exact as reference
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.env import Transition
 from hjb_jax.learn.hjb import advantages
-
-
-def compare(V, u, V_ref, u_ref) -> dict[str, Array]:
-    """``reference.metrics`` (V relative RMSE, policy cosine and vector error) plus ``value_min``.
-
-    Args: V (N,), u (N, 2), V_ref (N,), u_ref (N, 2).
-    """
-    out = dict(reference.metrics(V, u, V_ref, u_ref))
-    out["value_min"] = jnp.min(V)
-    return out
 
 
 def hjb_residual(model, tr: envlib.Transition, cost, discount) -> Float[Array, ""]:
@@ -70,3 +64,40 @@ def rollout_cost(model, env_params: envlib.EnvParams, key, n_starts: int, horizo
     ts = jnp.arange(horizon, dtype=jnp.float32) * p.dt
     (x, J, alive), _ = jax.lax.scan(body, init, ts)
     return starts, J
+
+
+class BranchReport(NamedTuple):
+    """How a candidate ``V`` fares against the value-function branch.
+
+    Attributes:
+        residual_rms: RMS of the Eq. (6) residual (small for *every* a.e. solution).
+        subsolution_violation: mean of ``relu(-A_critic)`` relative to mean cost.
+        min_value: smallest ``V`` over the sampled states (the value is >= 0).
+        rollout_gap: mean of ``(J_pi - V) / max(V, eps)`` where ``J_pi`` is the
+            Monte-Carlo cost of the greedy policy from sampled starts. For a
+            subsolution ``V``, ``V <= V_true <= J_pi``; a gap near 0 certifies
+            that ``V`` is the value function, a large gap flags a wrong branch
+            (phantom targets, wrong kink orientation, the negative branch).
+    """
+
+    residual_rms: Float[Array, ""]
+    subsolution_violation: Float[Array, ""]
+    min_value: Float[Array, ""]
+    rollout_gap: Float[Array, ""]
+
+
+def branch_report(model, tr: Transition, cost: Cost, discount, env_params, key,
+                  n_starts: int = 256, horizon: int = 400) -> BranchReport:
+    """Check a candidate against the maximal-subsolution characterisation (model-free).
+
+    Uses only observed transitions and closed-loop rollouts of the candidate's
+    own policy in the environment (no access to ``f`` or ``g``).
+    """
+    adv = advantages(model, tr, cost, discount)
+    res = jnp.sqrt(jnp.mean((adv.actor - adv.critic) ** 2))
+    viol = jnp.mean(jax.nn.relu(-adv.critic)) / jnp.mean(tr.cost)
+    starts, J = rollout_cost(model, env_params, key, n_starts, horizon, discount)
+    V0 = model.value(starts)
+    gap = jnp.mean((J - V0) / jnp.maximum(jnp.abs(V0), 0.1))
+    return BranchReport(residual_rms=res, subsolution_violation=viol,
+                        min_value=jnp.min(adv.value), rollout_gap=gap)

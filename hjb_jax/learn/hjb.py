@@ -8,8 +8,8 @@ Least squares on (6) alone cannot tell the value function from the other a.e.
 solutions of the PDE (MATH.md section 2). The value function is the *maximal
 subsolution*: ``A_critic >= 0`` for every observed ``(x, u, xdot)`` and, among
 those, the largest. The loss therefore carries two optional branch-selection
-terms, a subsolution penalty and a push toward larger ``V``, and
-``branch_report`` checks a candidate against the data.
+terms, a subsolution penalty and a push toward larger ``V``;
+``hjb_jax.learn.diagnostics.branch_report`` checks a candidate against the data.
 """
 
 from __future__ import annotations
@@ -89,42 +89,3 @@ def hjb_loss(model, tr: Transition, cost: Cost, discount, weights: LossWeights):
     terms = loss_terms(model, tr, cost, discount)
     total = sum(getattr(weights, k) * v for k, v in terms.items())
     return total, terms
-
-
-class BranchReport(NamedTuple):
-    """How a candidate ``V`` fares against the value-function branch.
-
-    Attributes:
-        residual_rms: RMS of the Eq. (6) residual (small for *every* a.e. solution).
-        subsolution_violation: mean of ``relu(-A_critic)`` relative to mean cost.
-        min_value: smallest ``V`` over the sampled states (the value is >= 0).
-        rollout_gap: mean of ``(J_pi - V) / max(V, eps)`` where ``J_pi`` is the
-            Monte-Carlo cost of the greedy policy from sampled starts. For a
-            subsolution ``V``, ``V <= V_true <= J_pi``; a gap near 0 certifies
-            that ``V`` is the value function, a large gap flags a wrong branch
-            (phantom targets, wrong kink orientation, the negative branch).
-    """
-
-    residual_rms: Float[Array, ""]
-    subsolution_violation: Float[Array, ""]
-    min_value: Float[Array, ""]
-    rollout_gap: Float[Array, ""]
-
-
-def branch_report(model, tr: Transition, cost: Cost, discount, env_params, key,
-                  n_starts: int = 256, horizon: int = 400) -> BranchReport:
-    """Check a candidate against the maximal-subsolution characterisation (model-free).
-
-    Uses only observed transitions and closed-loop rollouts of the candidate's
-    own policy in the environment (no access to ``f`` or ``g``).
-    """
-    from hjb_jax.learn.diagnostics import rollout_cost  # local: evaluate imports this module
-
-    adv = advantages(model, tr, cost, discount)
-    res = jnp.sqrt(jnp.mean((adv.actor - adv.critic) ** 2))
-    viol = jnp.mean(jax.nn.relu(-adv.critic)) / jnp.mean(tr.cost)
-    starts, J = rollout_cost(model, env_params, key, n_starts, horizon, discount)
-    V0 = model.value(starts)
-    gap = jnp.mean((J - V0) / jnp.maximum(jnp.abs(V0), 0.1))
-    return BranchReport(residual_rms=res, subsolution_violation=viol,
-                        min_value=jnp.min(adv.value), rollout_gap=gap)

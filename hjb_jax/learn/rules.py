@@ -1,31 +1,27 @@
-"""Update rules: optax-style ``init`` / ``update`` pairs that the trainer composes.
+"""Update rules: optax-style ``init`` / ``update`` pairs that the training program composes.
 
 A rule sees the model, its own state, one epoch's flat batch of transitions and
-the task (cost, discount, epoch index); it returns the new model and state and
-a dict of scalar diagnostics. Swapping the rule never touches the model or the
-environment.
+the task (cost, discount); it returns the new model and state and a dict of
+scalar diagnostics. Swapping the rule never touches the model or the
+environment. Each rule owns its settings, a dataclass defined here beside it
+(``hjb_jax.config`` nests them under ``trainer.``); its defaults are the
+project's defaults, written nowhere else.
 
 Rules provided:
 
-- ``first_order(optax_tx, weights)``: gradient descent on ``hjb.hjb_loss`` with
-  any optax transformation (the paper's Adam/SGD protocol, and the MLP default).
-- ``maximal_subsolution(...)``: the GP default. The critic is the *maximal
-  subsolution* over the observed transitions (MATH.md section 2): maximise the
-  mean of ``V`` over the visited states subject to ``A_critic >= 0`` on every
-  transition, ``V <= 0`` at every contact state and ``V >= 0`` on the visited
-  states. Because the GP is linear in ``mu_V`` this is a convex QP (an LP plus
-  a tiny ridge) that a dense interior-point method solves exactly in a few
-  seconds; no annealing schedule to tune and, unlike least squares on Eq. (6),
-  no drift to the lower a.e. solutions when the element moves. The actor is
-  then fitted to Eq. (6) with the critic fixed, by Levenberg-Marquardt (the
-  residual is quadratic in ``mu_u``).
-- ``gauss_newton(...)``: Levenberg-Marquardt on the whole Eq. (6) residual plus
-  the annealed push-up, for models linear in their critic parameters (GP). It is
-  kept as the measured alternative (MATH.md section 2 table).
+- :func:`maximal_subsolution` (``SubsolutionSettings``): the GP default. Critic
+  by the maximal-subsolution QP, actor by Levenberg-Marquardt on Eq. (6)
+  (``hjb_jax.learn.subsolution``). Needs a ``LinearHeads`` model.
+- :func:`subsolution_distill` (``SubsolutionSettings`` + ``DistillSettings``):
+  the MLP default. The same fit in a kernel basis, then projected onto any
+  model by Adam (a Sobolev fit of V and grad V, and u*).
+- :func:`first_order` (``FirstOrderSettings``): gradient descent on
+  ``hjb.hjb_loss`` with an optax transformation (the paper's Adam/SGD protocol).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 import equinox as eqx
@@ -34,8 +30,8 @@ import jax.numpy as jnp
 import optax
 
 from hjb_jax.learn.hjb import LossWeights, hjb_loss
-from hjb_jax.learn.ipm import solve_qp
-from hjb_jax.models.gp import GPModel
+from hjb_jax.learn.subsolution import subsolution_fit
+from hjb_jax.models.base import LinearHeads, ValueModel
 
 
 class Task(eqx.Module):
@@ -52,26 +48,92 @@ class UpdateRule(NamedTuple):
     update: Callable
 
 
-def trainable(model):
-    """Filter spec of the trained leaves: ``mu_v``/``mu_u`` for a GP, all MLP weights otherwise."""
-    spec = jax.tree.map(lambda _: False, model)
-    if isinstance(model, GPModel):
-        return eqx.tree_at(lambda m: (m.mu_v, m.mu_u), spec, (True, True))
-    spec = jax.tree.map(eqx.is_inexact_array, model)
-    return eqx.tree_at(lambda m: (m.input_scale, m.value_scale), spec, (False, False))
+@dataclass
+class SubsolutionSettings:
+    """The maximal-subsolution QP (``trainer.subsolution``).
+
+    Attributes:
+        ridge: ridge weight on the critic head, relative to the mean objective weight.
+        qp_iters: interior-point iteration cap.
+        actor_iters: Levenberg-Marquardt iterations of the actor fit (0: no actor fit).
+        n_positivity: ``V >= 0`` rows on the first visited states (rarely binding).
+        max_contacts: contact rows kept (static shape; padding fills the rest).
+    """
+
+    ridge: float = 1e-3
+    qp_iters: int = 50
+    actor_iters: int = 8
+    n_positivity: int = 2000
+    max_contacts: int = 2000
 
 
+@dataclass
+class DistillSettings:
+    """The projection of the kernel-basis solution onto the model (``trainer.distill``).
 
-def first_order(tx: optax.GradientTransformation,
-                weights: Callable[[jax.Array], LossWeights]) -> UpdateRule:
-    """Gradient steps of ``tx`` on the weighted HJB loss; ``weights(epoch)`` may anneal."""
+    Attributes:
+        fit_steps: Adam steps (one cosine-decayed schedule per epoch).
+        fit_batch: visited states per step.
+        lr: Adam's initial learning rate (decays to 3% of it).
+        w_grad: weight of the grad V term of the Sobolev fit.
+    """
 
-    def init(model):
-        params, _ = eqx.partition(model, trainable(model))
+    fit_steps: int = 2000
+    fit_batch: int = 4096
+    lr: float = 3e-3
+    w_grad: float = 1.0
+
+
+@dataclass
+class FirstOrderSettings:
+    """Gradient descent on the weighted HJB loss (``trainer.first_order``).
+
+    Attributes:
+        lr, lr_end: cosine-decayed learning rate over the run's epochs.
+        w_residual, w_actor_residual, w_contact, w_subsolution, w_positivity:
+            the ``hjb.LossWeights``.
+        push_start, push_end: the push toward larger V, annealed geometrically
+            (0 = off).
+    """
+
+    lr: float = 1e-3
+    lr_end: float = 1e-4
+    w_residual: float = 1.0
+    w_actor_residual: float = 0.0
+    w_contact: float = 10.0
+    w_subsolution: float = 0.0
+    w_positivity: float = 0.0
+    push_start: float = 0.0
+    push_end: float = 0.0
+
+
+def first_order(s: FirstOrderSettings, epochs: int, optimizer: str = "adam") -> UpdateRule:
+    """Gradient steps of ``optimizer`` (``adam``, or ``sgd`` with momentum 0.9) on the weighted
+    HJB loss; the learning-rate schedule spans ``epochs`` epochs."""
+    if optimizer not in ("adam", "sgd"):
+        raise ValueError(f"first_order: optimizer must be adam or sgd (got {optimizer!r})")
+    sched = optax.cosine_decay_schedule(s.lr, epochs, alpha=s.lr_end / s.lr)
+    tx = optax.adam(sched) if optimizer == "adam" else optax.sgd(sched, momentum=0.9)
+    E = float(epochs)
+
+    def weights(epoch):
+        frac = jnp.clip(epoch / E, 0.0, 1.0)
+        push = s.push_start * (s.push_end / s.push_start) ** frac if s.push_start > 0 else 0.0
+        return LossWeights(residual=s.w_residual, actor_residual=s.w_actor_residual, contact=s.w_contact,
+                           subsolution=s.w_subsolution, positivity=s.w_positivity, push=push)
+
+    return optax_rule(tx, weights)
+
+
+def optax_rule(tx: optax.GradientTransformation, weights: Callable[[jax.Array], LossWeights]) -> UpdateRule:
+    """Gradient steps of any optax ``tx`` on the HJB loss with ``weights(epoch)`` (may anneal)."""
+
+    def init(model: ValueModel):
+        params, _ = eqx.partition(model, model.trainable())
         return tx.init(params)
 
     def update(model, opt_state, tr, task, epoch):
-        params, static = eqx.partition(model, trainable(model))
+        params, static = eqx.partition(model, model.trainable())
         w = weights(epoch)
 
         def loss_fn(p):
@@ -85,176 +147,56 @@ def first_order(tx: optax.GradientTransformation,
     return UpdateRule(init, update)
 
 
-def _unit_rows(A, b):
-    n = jnp.linalg.norm(A, axis=1)
-    s = jnp.where(n > 1e-12, 1.0 / jnp.maximum(n, 1e-12), 1.0)
-    return A * s[:, None], b * s
-
-
-def critic_qp(model: GPModel, tr, task: Task, reg: float = 1e-3, iters: int = 50,
-              n_positivity: int = 2000, max_contacts: int = 2000):
-    """The maximal-subsolution QP for ``mu_V`` (see module docstring).
-
-    Rows (all ``<=``), one set per transition i:
-        subsolution: ``-(dJ(x_i).xdot_i - lambda J(x_i)) mu_V <= C(x_i, u_i)``;
-        contact (terminated i) ``J(x_next_i) mu_V <= 0``;
-    and positivity ``-J(x_i) mu_V <= 0`` on the first ``n_positivity`` states
-    (positivity rarely binds; a subset keeps the QP small).
-    Objective: minimise ``-mean_i J(x_i) mu_V + reg/2 * mean|w| |mu_V|^2``.
-
-    The QP is assembled and solved in float64 inside a scoped ``jax.enable_x64``
-    (the rest of the program stays float32): in float32 the interior-point
-    iteration stalls from round-off near the end of the central path (measured on
-    the static rectangle: not converged, V rel. RMSE 0.6 instead of 0.03).
-
-    Returns:
-        ``(mu_v (n,) in the model's dtype, IPMResult)``.
-    """
-    out_dtype = model.critic_head.dtype
-    with jax.enable_x64(True):
-        f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
-        model64, tr64 = jax.tree.map(f64, (model, tr))
-        task64 = jax.tree.map(f64, task)
-        z, res = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
-                              whiten=not isinstance(model, GPModel))
-    return z.astype(out_dtype), res
-
-
-def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten):
-    J = model.critic_features(tr.x)
-    D = model.critic_directional(tr.x, tr.xdot)
-    A1 = -(D - task.discount * J)
-    b1 = tr.cost
-    # Contact rows: inactive padding (0 mu <= 1) where the transition did not terminate.
-    # The first ``max_contacts`` terminated transitions (static shape); padding rows
-    # ``0 mu <= 1`` fill the rest.
-    idx = jnp.argsort(~tr.terminated, stable=True)[:max_contacts]
-    term = tr.terminated[idx]
-    A2 = jnp.where(term[:, None], model.critic_features(tr.x_next[idx]), 0.0)
-    b2 = jnp.where(term, 0.0, 1.0)
-    A3 = -J[:n_positivity]
-    b3 = jnp.zeros(A3.shape[0], b1.dtype)
-    A = jnp.concatenate([A1, A2, A3])
-    b = jnp.concatenate([b1, b2, b3])
-    w = jnp.mean(J, 0)
-    if whiten:
-        # Solve in coordinates where the features on the data are orthonormal
-        # (head = T z), dropping directions the data cannot see. MLP features are
-        # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
-        # singular even in float64.
-        _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
-        keep = S > 1e-7 * S[0]
-        T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
-        A, w = A @ T, w @ T
-    A, b = _unit_rows(A, b)
-    n = w.shape[0]
-    P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(n, dtype=w.dtype)
-    res = solve_qp(P, -w, A, b, iters=iters)
-    z = T @ res.z if whiten else res.z
-    return z, res
-
-
-def actor_lm(model: GPModel, tr, task: Task, iters: int = 8, damping: float = 1e-3,
-             max_points: int = 12000):
-    """Fit ``mu_u`` to the Eq. (6) residual with the critic fixed (Levenberg-Marquardt).
-
-    ``r_i = 1/2 (u_i - J_i mu_u)^T R (u_i - J_i mu_u) - A_critic_i``.
-    Uses the first ``max_points`` transitions (the actor has 2n parameters; more
-    points cost time and buy no accuracy). Returns ``(mu_u (n, 2), final RMS residual)``.
-    """
-    tr = jax.tree.map(lambda a: a[:max_points], tr)
-    R = task.cost.R
-    V = model.value(tr.x)
-    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
-    a_critic = tr.cost + gV - task.discount * V
-    J = model.actor_features(tr.x)
-    N, n = J.shape
-
-    def resid(mu_u):
-        us = J @ mu_u
-        du = tr.u - us
-        return 0.5 * jnp.einsum("ni,ij,nj->n", du, R, du) - a_critic, us
-
-    def body(_, mu_u):
-        r, us = resid(mu_u)
-        g = (us - tr.u) @ R.T  # dr/du*, (N, 2)
-        Jr = (J[:, :, None] * g[:, None, :]).reshape(N, 2 * n)
-        H = Jr.T @ Jr
-        lam = damping * jnp.trace(H) / (2 * n)
-        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), r @ Jr)
-        return mu_u - step.reshape(n, 2)
-
-    mu_u = jax.lax.fori_loop(0, iters, body, model.actor_head)
-    r, _ = resid(mu_u)
-    return mu_u, jnp.sqrt(jnp.mean(r**2))
-
-
-def subsolution_fit(model, tr, task: Task, reg: float, qp_iters: int, actor_iters: int, n_positivity: int,
-                    max_contacts: int):
-    """Critic by the maximal-subsolution QP, then actor by LM: ``(model, info)`` with the QP diagnostics."""
-    mu_v, res = critic_qp(model, tr, task, reg, qp_iters, n_positivity, max_contacts)
-    model = model.with_heads(critic_head=mu_v)
-    mu_u, r_rms = actor_lm(model, tr, task, actor_iters)
-    model = model.with_heads(actor_head=mu_u)
-    info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
-            "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
-            "qp_iterations": res.iterations}
-    return model, info
-
-
-def maximal_subsolution(reg: float = 1e-3, qp_iters: int = 50, actor_iters: int = 8,
-                        n_positivity: int = 2000, max_contacts: int = 2000) -> UpdateRule:
+def maximal_subsolution(s: SubsolutionSettings) -> UpdateRule:
     """GP default rule: critic by the maximal-subsolution QP, actor by LM on Eq. (6)."""
 
     def init(model):
-        if not hasattr(model, "critic_features"):
+        if not isinstance(model, LinearHeads):
             raise TypeError(f"trainer.rule=maximal_subsolution needs a model linear in its heads "
-                            f"(GPModel, MLPModel), got {type(model).__name__}")
+                            f"(hjb_jax.models.LinearHeads: GP, MLP), got {type(model).__name__}")
         return ()
 
     def update(model, state, tr, task, epoch):
-        model, info = subsolution_fit(model, tr, task, reg, qp_iters, actor_iters, n_positivity, max_contacts)
+        model, info = subsolution_fit(model, tr, task, s)
         return model, state, info
 
     return UpdateRule(init, update)
 
 
-def subsolution_distill(aux: GPModel, reg: float = 1e-3, qp_iters: int = 50, actor_iters: int = 8,
-                        n_positivity: int = 2000, max_contacts: int = 2000, fit_steps: int = 3000,
-                        fit_batch: int = 4096, lr: float = 3e-3, w_grad: float = 1.0,
+def subsolution_distill(basis: LinearHeads, s: SubsolutionSettings, d: DistillSettings,
                         seed: int = 0) -> UpdateRule:
-    """MLP default rule: the maximal subsolution in a kernel basis, then projected onto the MLP.
+    """MLP default rule: the maximal subsolution in a kernel basis, then projected onto the model.
 
-    Stage 1 is the GP default rule on the epoch's transitions, with ``aux`` (a GP
+    Stage 1 is the GP default rule on the epoch's transitions, with ``basis`` (a GP
     skeleton: base points, lengthscale) as the basis: the maximal-subsolution QP
-    for V, Levenberg-Marquardt on Eq. (6) for u*. Stage 2 fits the MLP critic to
-    that V *and its gradient* (a Sobolev fit, so that ``jax.grad`` of the MLP's
-    V carries the policy-relevant shape) and the MLP actor to that u*, by Adam
-    on minibatches of the visited states. Both stages see only the transitions;
-    the kernel basis is a solver device that the primitive does not keep: the
-    result is a plain MLP whose evaluation cost does not grow with base points.
+    for V, Levenberg-Marquardt on Eq. (6) for u*. Stage 2 fits the model's critic
+    to that V *and its gradient* (a Sobolev fit, so that ``jax.grad`` of the
+    model's V carries the policy-relevant shape) and its actor to that u*, by
+    Adam on minibatches of the visited states. Both stages see only the
+    transitions; the kernel basis is a solver device that the primitive does not
+    keep: with an MLP the result is a plain MLP whose evaluation cost does not
+    grow with base points.
 
     Why not Adam on the HJB loss directly: the maximal-subsolution problem is
     non-convex in MLP weights, and every first-order variant we measured
     (annealed push-up + subsolution hinge, full residual, head-QP polish)
     stalled at V rel. RMSE 0.35-0.67 on the static rectangle (README).
     """
-    tx = optax.adam(optax.cosine_decay_schedule(lr, fit_steps, alpha=0.03))
+    tx = optax.adam(optax.cosine_decay_schedule(d.lr, d.fit_steps, alpha=0.03))
 
-    def init(model):
-        if isinstance(model, GPModel):
-            raise TypeError("trainer.rule=distill fits an MLP; a GP model uses maximal_subsolution directly")
+    def init(model: ValueModel):
+        if not isinstance(basis, LinearHeads):
+            raise TypeError(f"subsolution_distill: the basis must be linear in its heads (got {type(basis).__name__})")
         return ()
 
     def update(model, state, tr, task, epoch):
-        teacher, qp_info = subsolution_fit(aux, tr, task, reg, qp_iters, actor_iters, n_positivity,
-                                           max_contacts)
+        teacher, qp_info = subsolution_fit(basis, tr, task, s)
         X = tr.x
         Vt, Gt, Ut = teacher.value(X), teacher.grad_value(X), teacher.policy(X)
         sv = jnp.mean(Vt**2) + 1e-12
         sg = jnp.mean(jnp.sum(Gt**2, -1)) + 1e-12
         su = jnp.mean(jnp.sum(Ut**2, -1)) + 1e-12
-        params, static = eqx.partition(model, trainable(model))
+        params, static = eqx.partition(model, model.trainable())
 
         def loss_fn(p, idx):
             m = eqx.combine(p, static)
@@ -262,16 +204,16 @@ def subsolution_distill(aux: GPModel, reg: float = 1e-3, qp_iters: int = 50, act
             lv = jnp.mean((m.value(x) - Vt[idx]) ** 2) / sv
             lg = jnp.mean(jnp.sum((m.grad_value(x) - Gt[idx]) ** 2, -1)) / sg
             lu = jnp.mean(jnp.sum((m.policy(x) - Ut[idx]) ** 2, -1)) / su
-            return lv + w_grad * lg + lu, (lv, lg, lu)
+            return lv + d.w_grad * lg + lu, (lv, lg, lu)
 
         def step(carry, key):
             p, o = carry
-            idx = jax.random.randint(key, (fit_batch,), 0, X.shape[0])
+            idx = jax.random.randint(key, (d.fit_batch,), 0, X.shape[0])
             (loss, parts), g = jax.value_and_grad(loss_fn, has_aux=True)(p, idx)
             upd, o = tx.update(g, o, p)
             return (optax.apply_updates(p, upd), o), (loss, *parts)
 
-        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), epoch), fit_steps)
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), epoch), d.fit_steps)
         (params, _), (loss, lv, lg, lu) = jax.lax.scan(step, (params, tx.init(params)), keys)
         info = {**qp_info, "teacher_loss": qp_info["loss"], "loss": loss[-1], "fit_value": lv[-1],
                 "fit_grad": lg[-1], "fit_policy": lu[-1]}

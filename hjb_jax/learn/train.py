@@ -7,9 +7,6 @@ vmap over episodes, ``lax.scan`` over time) then one call of the update rule
 bar, logging and checkpoints. Every random number derives from ``seed``: the
 epoch keys are ``split(PRNGKey(seed), epochs)`` whatever the chunking, so a
 resumed run reproduces an uninterrupted one.
-
-Run as a script (``python -m hjb_jax.learn.train`` or ``hjb-train``) it is the Hydra CLI
-of ``hjb_jax.cli.train``.
 """
 
 from __future__ import annotations
@@ -57,11 +54,7 @@ class TrainState(NamedTuple):
 
 
 def epoch_fn(rule: UpdateRule, n_envs: int, n_steps: int) -> Callable:
-    """One epoch as a pure function ``(env_params, task, TrainState, key) -> (TrainState, info)``.
-
-    The element (``env_params``, ``task``) is an argument, so that ``jax.vmap``
-    over it trains a batch of elements in one call (``train(..., batched=True)``).
-    """
+    """One epoch as a pure function ``(env_params, task, TrainState, key) -> (TrainState, info)``."""
 
     def epoch(env_params, task, state: TrainState, key):
         tr = envlib.flatten(envlib.rollout_explore(env_params, key, n_envs, n_steps))
@@ -73,15 +66,52 @@ def epoch_fn(rule: UpdateRule, n_envs: int, n_steps: int) -> Callable:
     return epoch
 
 
-def make_epoch(env_params: envlib.EnvParams, rule: UpdateRule, task: Task, n_envs: int,
-               n_steps: int) -> Callable:
-    """The scan body of one epoch: ``(TrainState, key) -> (TrainState, info)``."""
+def make_train(rule: UpdateRule, n_envs: int, n_steps: int, batch_method: str | None = None) -> Callable:
+    """The training program, in the purejaxrl manner: a pure function of the element.
+
+        train_chunk(env_params, task, state, keys (E, 2)) -> (state, infos)
+
+    runs ``E = len(keys)`` epochs as one ``lax.scan``. The element (``env_params``,
+    ``task``) is an *argument*, not a constant baked into the program: jit it once
+    (``eqx.filter_jit``) and every element of the same shapes (same vertex count)
+    reuses the compiled program. ``batch_method`` trains B elements at once:
+    ``env_params``, ``task`` and ``state`` then carry a leading axis of B (see
+    :func:`stack`) and every element sees the same epoch keys, so element ``b``
+    equals a separate run of it up to float round-off:
+
+    - ``"vmap"``: vectorised, the elements share every kernel launch (the fast
+      choice on a GPU);
+    - ``"map"``: ``lax.map``, one element after another in one program (same
+      FLOPs as separate runs, one compile; measured faster than ``vmap`` on a
+      2-core CPU, where vectorising bigger arrays only adds memory traffic).
+    """
     f = epoch_fn(rule, n_envs, n_steps)
-    return lambda state, key: f(env_params, task, state, key)
+    if batch_method is None:
+        body = f
+    elif batch_method == "vmap":
+        body = jax.vmap(f, in_axes=(0, 0, 0, None))
+    elif batch_method == "map":
+        def body(env_params, task, state, key):
+            return jax.lax.map(lambda a: f(*a, key), (env_params, task, state))
+    else:
+        raise ValueError(f"batch_method must be None, vmap or map (got {batch_method!r})")
+
+    def train_chunk(env_params, task, state: TrainState, keys):
+        # The scan carry holds arrays only (an MLP's activation function is a static leaf).
+        dyn0, static = eqx.partition(state, eqx.is_array)
+
+        def scan_body(dyn, k):
+            new, info = body(env_params, task, eqx.combine(dyn, static), k)
+            return eqx.filter(new, eqx.is_array), info
+
+        dyn, info = jax.lax.scan(scan_body, dyn0, keys)
+        return eqx.combine(dyn, static), info
+
+    return train_chunk
 
 
 def init_state(model, rule: UpdateRule) -> TrainState:
-    """The ``TrainState`` at epoch 0."""
+    """The ``TrainState`` at epoch 0 (the one initialisation; batched callers vmap it)."""
     return TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
 
 
@@ -102,6 +132,29 @@ def resolve_batch_method(method: str) -> str:
     if method == "auto":
         return "map" if jax.default_backend() == "cpu" else "vmap"
     return method
+
+
+_PROGRAMS: dict = {}
+
+
+def compiled_program(rule: UpdateRule, n_envs: int, n_steps: int, batch_method: str | None, args: tuple):
+    """The compiled :func:`make_train` program for ``args = (env_params, task, state, keys)``.
+
+    Kept per (rule, budget, batch method, argument shapes and static leaves): the
+    element's numbers are arguments, so a second element of the same shapes (or a
+    resumed chunk) runs without compiling. The cache holds at most 16 programs.
+    """
+    dyn, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dyn)
+    sig = (rule, n_envs, n_steps, batch_method, treedef, tuple((a.shape, a.dtype) for a in leaves),
+           jax.tree.structure(static), tuple(jax.tree.leaves(static)))
+    prog = _PROGRAMS.get(sig)
+    if prog is None:
+        if len(_PROGRAMS) >= 16:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        prog = eqx.filter_jit(make_train(rule, n_envs, n_steps, batch_method)).lower(*args).compile()
+        _PROGRAMS[sig] = prog
+    return prog
 
 
 def _chunk_size(epochs: int, target: int) -> int:
@@ -151,47 +204,28 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     import numpy as np
     from tqdm.auto import tqdm
 
+    method = resolve_batch_method(batch_method) if batched else None
     if state is None:
         state = eqx.filter_vmap(lambda m: init_state(m, rule))(model) if batched else init_state(model, rule)
     keys = jax.random.split(jax.random.PRNGKey(seed), epochs)
     c = _chunk_size(epochs, chunk)
-    f = epoch_fn(rule, n_envs, n_steps)
-    if batched:
-        method = resolve_batch_method(batch_method)
-        if method == "vmap":
-            fb = jax.vmap(f, in_axes=(0, 0, 0, None))
-            body = lambda s, k: fb(env_params, task, s, k)  # noqa: E731
-        else:
-            body = lambda s, k: jax.lax.map(lambda a: f(*a, k), (env_params, task, s))  # noqa: E731
-    else:
-        body = lambda s, k: f(env_params, task, s, k)  # noqa: E731
-    # The scan carry holds arrays only (an MLP's activation function is a static leaf).
-    _, static = eqx.partition(state, eqx.is_array)
-
-    def scan_body(dyn, k):
-        new, info = body(eqx.combine(dyn, static), k)
-        return eqx.filter(new, eqx.is_array), info
-
-    @eqx.filter_jit
-    def run_chunk(s, ks):
-        dyn, info = jax.lax.scan(scan_body, eqx.filter(s, eqx.is_array), ks)
-        return eqx.combine(dyn, static), info
     start = int(jnp.max(state.epoch))
     if start % c:
         raise ValueError(f"resume epoch {start} is not a multiple of the chunk size {c}")
     history: dict[str, list] = {}
     t0 = time.perf_counter()
     steps_per_epoch = n_envs * n_steps * (int(state.epoch.shape[0]) if batched else 1)
-    # Compile ahead of time, so that the compile time is reported on its own.
-    if start < epochs:
-        run_chunk = run_chunk.lower(state, keys[start:start + c]).compile()
+    # Compiled ahead of time (so that the compile time is reported on its own), once per
+    # program and argument signature: a second element of the same shapes reuses it.
+    run_chunk = compiled_program(rule, n_envs, n_steps, method, (env_params, task, state, keys[start:start + c])) \
+        if start < epochs else None
     compile_seconds = time.perf_counter() - t0
     if on_compiled is not None:
         on_compiled(compile_seconds)
     bar = tqdm(total=epochs, initial=start, disable=not progress, desc="train", unit="epoch")
     try:
         for e0 in range(start, epochs, c):
-            new_state, infos = run_chunk(state, keys[e0:e0 + c])
+            new_state, infos = run_chunk(env_params, task, state, keys[e0:e0 + c])
             infos = jax.tree.map(np.asarray, infos)
             _check_finite(new_state, infos, e0)
             state = new_state
@@ -211,8 +245,3 @@ def train(env_params: envlib.EnvParams, model, rule: UpdateRule, task: Task, *, 
     hist["env_steps"] = (epochs - start) * steps_per_epoch
     return state.model, hist
 
-
-if __name__ == "__main__":  # pragma: no cover - the CLI is tested through subprocesses
-    from hjb_jax.cli.train import main
-
-    main()

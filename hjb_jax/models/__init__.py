@@ -1,6 +1,7 @@
-"""Critic + actor models. Each gives ``value``, ``grad_value`` (by ``jax.grad``) and ``policy``."""
+"""Critic + actor models (layer 2). ``base`` defines the two interfaces the rest of hjb_jax uses."""
 
-from hjb_jax.models.gp import GPModel, disc_base_points
+from hjb_jax.models.base import LinearHeads, ValueModel
+from hjb_jax.models.gp import GPModel, GPWeights, disc_base_points
 from hjb_jax.models.mlp import MLPModel
 
-__all__ = ["GPModel", "MLPModel", "disc_base_points"]
+__all__ = ["GPModel", "GPWeights", "LinearHeads", "MLPModel", "ValueModel", "disc_base_points"]

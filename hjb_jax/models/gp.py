@@ -16,12 +16,13 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from hjb_jax.models.base import ValueModel
+from hjb_jax.models.base import LinearHeads, ValueModel
 
 
 def disc_base_points(radius: float, spacing: float) -> np.ndarray:
@@ -36,11 +37,16 @@ def disc_base_points(radius: float, spacing: float) -> np.ndarray:
 
 
 def rbf(a: Float[Array, "N 2"], b: Float[Array, "n 2"], lengthscale) -> Float[Array, "N n"]:
+    """The RBF kernel matrix ``k(a_i, b_j)``: the one kernel evaluation of every GP here.
+
+    Squared distances are formed as differences (not ``|a|^2 + |b|^2 - 2 a.b``,
+    which cancels in float32 near the base points: up to 3e-3 in V, measured).
+    """
     d2 = jnp.sum((a[:, None, :] - b[None, :, :]) ** 2, -1)
     return jnp.exp(-0.5 * d2 / lengthscale**2)
 
 
-class GPModel(ValueModel):
+class GPModel(LinearHeads):
     """Eq. (7) over fixed base points.
 
     Attributes:
@@ -82,37 +88,63 @@ class GPModel(ValueModel):
         return rbf(x, self.base, self.lengthscale) @ self.kinv
 
     def value1(self, x):
-        return rbf(x[None], self.base, self.lengthscale)[0] @ (self.kinv @ self.mu_v)
+        return self.value(x[None])[0]
 
     def policy1(self, x):
-        return rbf(x[None], self.base, self.lengthscale)[0] @ (self.kinv @ self.mu_u)
+        return self.policy(x[None])[0]
 
     def value(self, x):
-        return rbf(x, self.base, self.lengthscale) @ (self.kinv @ self.mu_v)
+        return self.prepared().value_policy(x)[0]
 
     def policy(self, x):
-        return rbf(x, self.base, self.lengthscale) @ (self.kinv @ self.mu_u)
+        return self.prepared().value_policy(x)[1]
 
-    # --- linear-in-the-head view shared with the MLP (used by hjb_jax.learn.rules)
-    @property
-    def critic_head(self):
-        return self.mu_v
+    def value_policy(self, x):
+        return self.prepared().value_policy(x)
 
-    @property
-    def actor_head(self):
-        return self.mu_u
+    def prepared(self) -> GPWeights:
+        """The same posterior mean with ``K^{-1} [mu_V, mu_u]`` formed once (the composer's form)."""
+        return GPWeights(self.base, self.lengthscale, self.kinv @ jnp.concatenate([self.mu_v[:, None], self.mu_u], 1))
 
+    def trainable(self):
+        spec = jax.tree.map(lambda _: False, self)
+        return eqx.tree_at(lambda m: (m.mu_v, m.mu_u), spec, (True, True))
+
+    # --- the LinearHeads view (hjb_jax.learn.rules)
     def critic_features(self, x):
         return self.features(x)
 
     def actor_features(self, x):
         return self.features(x)
 
-    def critic_directional(self, x, d):
-        return self.directional_features(x, d)
 
+class GPWeights(ValueModel):
+    """A GP posterior mean as kernel weights: ``[V, u*](x) = k(x, X#) @ alpha``.
 
-    def directional_features(self, x: Float[Array, "N 2"], d: Float[Array, "N 2"]) -> Float[Array, "N n"]:
-        """Rows ``dJ(x_i)/dx . d_i`` so that ``grad V(x_i) . d_i = rows @ mu_v`` (by ``jax.jvp``)."""
-        f1 = lambda xi: self.features(xi[None])[0]  # noqa: E731
-        return jax.vmap(lambda xi, di: jax.jvp(f1, (xi,), (di,))[1])(x, d)
+    ``GPModel.prepared()`` gives it, with ``alpha = K^{-1} [mu_V, mu_u]``; it
+    evaluates through the same :func:`rbf` as ``GPModel`` (one kernel evaluation
+    for V and u*), so the two agree to float rounding of the product order.
+
+    Attributes:
+        base: (n, 2) base points. lengthscale: (). alpha: (n, 3) columns ``K^{-1} mu_V``, ``K^{-1} mu_u``.
+    """
+
+    base: Float[Array, "n 2"]
+    lengthscale: Float[Array, ""]
+    alpha: Float[Array, "n 3"]
+
+    def value1(self, x):
+        return self.value_policy(x[None])[0][0]
+
+    def policy1(self, x):
+        return self.value_policy(x[None])[1][0]
+
+    def value(self, x):
+        return self.value_policy(x)[0]
+
+    def policy(self, x):
+        return self.value_policy(x)[1]
+
+    def value_policy(self, x: Float[Array, "N 2"]) -> tuple[Float[Array, " N"], Float[Array, "N 2"]]:
+        out = rbf(x, self.base, self.lengthscale) @ self.alpha
+        return out[:, 0], out[:, 1:]

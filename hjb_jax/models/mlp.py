@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from hjb_jax.models.base import ValueModel
+from hjb_jax.models.base import LinearHeads
 
 
 def _hidden(key, width, depth):
@@ -34,7 +34,7 @@ def _features(hidden, x):
     return jnp.concatenate([h, jnp.ones((1,), h.dtype)])
 
 
-class MLPModel(ValueModel):
+class MLPModel(LinearHeads):
     """Critic ``V`` and actor ``u*``, each ``depth`` tanh layers of ``width`` plus a linear head.
 
     Attributes:
@@ -53,6 +53,7 @@ class MLPModel(ValueModel):
     value_scale: Float[Array, ""]
     critic_field: ClassVar[str] = "critic_head"
     actor_field: ClassVar[str] = "actor_head"
+    qp_whiten: ClassVar[bool] = True  # hidden features are nearly collinear (condition ~1e8 at init)
 
     def __init__(self, key, width: int = 64, depth: int = 2, input_scale=5.5, value_scale=5.0):
         k1, k2, k3, k4 = jax.random.split(key, 4)
@@ -78,14 +79,15 @@ class MLPModel(ValueModel):
     def policy1(self, x):
         return _features(self.actor_hidden, x / self.input_scale) @ self.actor_head
 
+    def trainable(self):
+        """Every weight but the fixed input and value scales."""
+        spec = jax.tree.map(eqx.is_inexact_array, self)
+        return eqx.tree_at(lambda m: (m.input_scale, m.value_scale), spec, (False, False))
+
     # --- linear-in-the-head view (used by the second-order rules)
     def critic_features(self, x: Float[Array, "N 2"]) -> Float[Array, "N w1"]:
         """Rows ``phi`` with ``V(x) = phi(x) @ critic_head``: (N, 2) -> (N, width + 1)."""
         return self.value_scale * jax.vmap(lambda xi: _features(self.critic_hidden, xi / self.input_scale))(x)
-
-    def critic_directional(self, x, d):
-        f1 = lambda xi: self.critic_features(xi[None])[0]  # noqa: E731
-        return jax.vmap(lambda xi, di: jax.jvp(f1, (xi,), (di,))[1])(x, d)
 
     def actor_features(self, x):
         return jax.vmap(lambda xi: _features(self.actor_hidden, xi / self.input_scale))(x)

@@ -111,6 +111,3 @@ class PPOModel(ValueModel):
         a = jnp.tanh(loc) if self.squash == "tanh" else jnp.clip(loc, -1.0, 1.0)
         return clip_norm(self.u_max * a, self.u_max)
 
-    def value_policy(self, x: Float[Array, "N 2"]):
-        """``(V (N,), u* (N, 2))`` (the composer's fast path)."""
-        return self.value(x), self.policy(x)

@@ -31,8 +31,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from hjb_jax.element.geometry import Circle, Polygon, Rectangle, Shape
-from hjb_jax.element.geometry import _float as _f
-from hjb_jax.element.geometry import _safe_norm as _norm
+from hjb_jax.element.shapes import _float as _f
+from hjb_jax.element.shapes import _safe_norm as _norm
 from hjb_jax.reference.grid import GridSolution, grid_solve
 
 __all__ = [

@@ -17,8 +17,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from hjb_jax.element.geometry import Shape
-from hjb_jax.element.geometry import _float as _f
-from hjb_jax.element.geometry import _safe_norm as _norm
+from hjb_jax.element.shapes import _float as _f
+from hjb_jax.element.shapes import _safe_norm as _norm
 
 # ----------------------------------------------------------------------------
 # Grid solver: semi-Lagrangian value iteration

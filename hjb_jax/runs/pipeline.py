@@ -16,43 +16,48 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_jax.config import schema as C
+from hjb_jax import config as C
 from hjb_jax.element import env as envlib
 from hjb_jax.element import geometry
-from hjb_jax.reference import exact as ref
-from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_state
-from hjb_jax.learn.diagnostics import compare, hjb_residual
+from hjb_jax.learn.diagnostics import hjb_residual
+from hjb_jax.learn.train import TrainingDiverged, init_state, resolve_batch_method, stack, train, unstack
 from hjb_jax.primitive.core import Primitive, save_primitive
-from hjb_jax.learn.train import TrainingDiverged, TrainState, resolve_batch_method, stack, train, unstack
-from hjb_jax.learn.rules import Task
+from hjb_jax.reference.choice import Reference
+from hjb_jax.reference.exact import metrics as reference_metrics
+from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_state
 
 
-def evaluate_primitive(prim: Primitive, env_params, cfg: C.TrainConfig) -> dict:
-    """Errors against the exact reference (when one exists) and the held-out HJB residual."""
+def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None, eval_radius: float,
+                       key) -> dict:
+    """Errors against ``reference`` (when there is one) and the held-out HJB residual.
+
+    Args:
+        prim: the trained primitive.
+        env_params: the exploration task (for the held-out transitions).
+        reference: from ``hjb_jax.reference.choice.choose_reference`` (``None``: no reference).
+        eval_radius: radius of the evaluation disc (outside the element).
+        key: PRNG key of the held-out transitions.
+    """
     out: dict = {}
-    vel = np.asarray(prim.velocity)
-    std = bool(np.allclose(np.asarray(prim.cost.R), np.eye(2)) and np.allclose(prim.cost.u_c, 0))
-    method = cfg.reference
-    if method != "none" and std and float(prim.cost.q) > 0:
-        fn, name = ref.reference(prim.shape, vel, float(prim.cost.q), float(prim.discount),
-                                 method=method)
-        grid = ref.evaluation_grid(prim.shape, cfg.env.eval_radius, spacing=0.1)
-        Vr, ur = fn(grid)
+    if reference is not None:
+        grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
         m = _grid_metrics(prim.model, grid, Vr, ur)
         out.update({k: float(v) for k, v in m.items()})
-        out["reference"] = name
+        out["reference"] = reference.name
         out["eval_points"] = int(grid.shape[0])
     else:
         out["reference"] = "none"
-    out["hjb_residual"] = float(_held_out_residual(prim.model, env_params, jax.random.PRNGKey(cfg.seed + 10_007),
-                                                   prim.cost, prim.discount))
+    out["hjb_residual"] = float(_held_out_residual(prim.model, env_params, key, prim.cost, prim.discount))
     return out
 
 
 # One compiled program each (run eagerly, the evaluation compiled ~150 small programs: 9 s of a 37 s run).
 @eqx.filter_jit
 def _grid_metrics(model, grid, Vr, ur):
-    return compare(model.value(grid), model.policy(grid), Vr, ur)
+    V, u = model.value_policy(grid)
+    out = dict(reference_metrics(V, u, Vr, ur))
+    out["value_min"] = jnp.min(V)
+    return out
 
 
 @eqx.filter_jit
@@ -97,7 +102,7 @@ def _initial_state(cfg: C.TrainConfig, out: Path, model, rule, resolved: dict):
     """The fresh ``TrainState``, or with ``resume=true`` the checkpoint in ``out`` (and its seconds)."""
     import warnings
 
-    fresh = TrainState(model, rule.init(model), jnp.asarray(0, jnp.int32))
+    fresh = init_state(model, rule)
     if cfg.resume:
         if latest_meta(out) is None:
             warnings.warn(f"resume=true but {out / 'train_state'} holds no checkpoint: starting at epoch 0",
@@ -116,44 +121,34 @@ def _diverged(e: TrainingDiverged, kept: str) -> TrainingDiverged:
     return err
 
 
-def _element(cfg: C.TrainConfig):
-    """``(shape, env_params, task)``: the element, its exploration env and what its update rule sees."""
-    shape = C.build_shape(cfg.element)
-    env_params = C.build_env(cfg, shape)
-    return shape, env_params, Task(env_params.cost, jnp.float32(cfg.discount))
-
-
 def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | None = None) -> dict:
     """Train one primitive and write ``metrics.json``, the primitive and figures to ``out_dir``."""
     t_start = time.perf_counter()
     C.validate(cfg)
     out = Path(out_dir or cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    shape, env_params, task = _element(cfg)
-    if cfg.trainer.rule in ("ppo", "sb3_ppo"):  # the RL baselines (MATH.md section 7)
+    built = C.build(cfg)
+    resolved = resolved if resolved is not None else C.to_dict(cfg)
+    if built.rule is None:  # the RL baselines (MATH.md section 7)
         from hjb_jax.baselines import train_baseline
 
         if cfg.resume:
             raise C.ConfigError(f"resume=true is not available for trainer.rule={cfg.trainer.rule} (the PPO "
                                 "baselines train in one call of their library, without train-state checkpoints)")
-        model, hist = train_baseline(cfg, shape, progress=cfg.progress)
+        model, hist = train_baseline(cfg, built, progress=cfg.progress)
         rows = {k: v for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 1}
         if rows:  # one line per PPO evaluation point
             _History(out / "history.jsonl", 0).append(len(next(iter(rows.values()))), rows)
-        resolved = resolved if resolved is not None else C.to_dict(cfg)
-        return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
-    model = C.build_model(cfg)
-    rule = C.build_rule(cfg)
+        return _finish(cfg, built, out, model, hist, resolved, t_start)
     t = cfg.trainer
-    n_base = getattr(model, "n_base", None)
+    n_base = getattr(built.model, "n_base", None)
     if t.rule == "maximal_subsolution" and n_base and t.n_envs * t.n_steps < 20 * n_base:
         import warnings
 
         warnings.warn(f"{t.n_envs * t.n_steps} transitions for {n_base} GP base points: below 20 per "
                       "base point the fit is unreliable (measured: 2,000 transitions gave V rel. RMSE 6.6, "
                       "20,000 gave 0.04)", stacklevel=2)
-    resolved = resolved if resolved is not None else C.to_dict(cfg)
-    state, prev_seconds = _initial_state(cfg, out, model, rule, resolved)
+    state, prev_seconds = _initial_state(cfg, out, built.model, built.rule, resolved)
     start = int(state.epoch)
     log = _History(out / "history.jsonl", start)
     last_ckpt = [start]
@@ -166,7 +161,7 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
             last_ckpt[0] = e
 
     try:
-        model, hist = train(env_params, model, rule, task, epochs=t.epochs, n_envs=t.n_envs,
+        model, hist = train(built.env, built.model, built.rule, built.task, epochs=t.epochs, n_envs=t.n_envs,
                             n_steps=t.n_steps, seed=cfg.seed, chunk=t.chunk, progress=cfg.progress,
                             state=state, on_chunk=on_chunk)
     except TrainingDiverged as e:
@@ -178,26 +173,26 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     hist["env_steps"] = t.epochs * t.n_envs * t.n_steps
     if "loss" not in hist:  # resumed a finished run: nothing left to train
         hist["loss"] = np.asarray([log.last.get("loss", float("nan"))])
-    if t.polish:
-        model, h2 = train(env_params, model, C.build_polish_rule(cfg), task, epochs=1,
-                          n_envs=t.polish_n_envs, n_steps=t.polish_n_steps, seed=cfg.seed + 1,
-                          progress=False)
-        hist["train_seconds"] += h2["train_seconds"]
-        hist["env_steps"] += h2["env_steps"]
-        for k in ("qp_converged", "qp_gap", "qp_dual"):
-            hist[k] = h2[k]
-    return _finish(cfg, out, model, shape, env_params, hist, resolved, t_start)
+    return _finish(cfg, built, out, model, hist, resolved, t_start)
 
 
-def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict, resolved: dict,
+def make_primitive(built: C.Built, model) -> Primitive:
+    """The primitive of a trained ``model`` for the element of ``built``."""
+    return Primitive(model=model, shape=built.shape, velocity=built.env.dynamics.velocity, cost=built.task.cost,
+                     discount=built.task.discount, domain_radius=built.env.domain_radius,
+                     u_max=jnp.float32(built.u_max), kind=built.role)
+
+
+def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
             t_start: float) -> dict:
-    """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json."""
+    """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json.
+
+    ``cfg`` supplies the run's own settings only (figures, seed, the labels in metrics.json).
+    """
     jax.block_until_ready(model)
-    prim = Primitive(model=model, shape=shape, velocity=env_params.dynamics.velocity,
-                     cost=env_params.cost, discount=jnp.float32(cfg.discount),
-                     domain_radius=jnp.float32(cfg.env.domain_radius), u_max=jnp.float32(cfg.u_max),
-                     kind=cfg.element.role)
-    metrics = evaluate_primitive(prim, env_params, cfg)
+    prim = make_primitive(built, model)
+    metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
+                                 jax.random.PRNGKey(cfg.seed + 10_007))
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
@@ -210,12 +205,12 @@ def _finish(cfg: C.TrainConfig, out: Path, model, shape, env_params, hist: dict,
 
         warnings.warn(f"the critic QP stopped short of its tolerance (gap {metrics['qp_gap']:.2g}, relative "
                       f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
-                      "trainer.qp_iters or more transitions may help", stacklevel=3)
+                      "trainer.subsolution.qp_iters or more transitions may help", stacklevel=3)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     if cfg.figures:
         from hjb_jax.plotting import primitive as plotting
 
-        plotting.primitive_figures(prim, out, eval_radius=cfg.env.eval_radius)
+        plotting.primitive_figures(prim, out, eval_radius=built.eval_radius)
     metrics["wall_seconds"] = time.perf_counter() - t_start
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
@@ -244,8 +239,6 @@ def _check_batch(cfgs: list[C.TrainConfig]) -> None:
         if cfg.resume:
             raise C.ConfigError(f"run_batch: config {i} has resume=true; batched runs do not checkpoint "
                                 "(train the element alone to resume it)")
-        if cfg.trainer.polish:
-            raise C.ConfigError(f"run_batch: config {i} has trainer.polish=true, which batched runs lack")
 
 
 def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = None,
@@ -271,23 +264,23 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
     outs = [Path(d) for d in (out_dirs or [c.out_dir for c in cfgs])]
     if len(outs) != len(cfgs) or len({o.resolve() for o in outs}) != len(outs):
         raise C.ConfigError(f"run_batch: need {len(cfgs)} distinct output directories (got {len(outs)})")
-    shapes, envs, tasks = zip(*[_element(c) for c in cfgs])
-    kinds = {(type(s).__name__, tuple(s.vertices.shape) if isinstance(s, geometry.Polygon) else ())
-             for s in shapes}
+    builts = [C.build(c) for c in cfgs]
+    kinds = {(type(b.shape).__name__, tuple(b.shape.vertices.shape) if isinstance(b.shape, geometry.Polygon) else ())
+             for b in builts}
     if len(kinds) != 1:
         raise C.ConfigError(f"run_batch: every element must have the same shape kind and vertex count "
                             f"(got {sorted(kinds)})")
     cfg0, t = cfgs[0], cfgs[0].trainer
-    model = C.build_model(cfg0)
-    rule = C.build_rule(cfg0)
+    b0 = builts[0]
     B = len(cfgs)
-    models, hist = train(stack(list(envs)), stack([model] * B), rule, stack(list(tasks)), epochs=t.epochs,
+    models, hist = train(stack([b.env for b in builts]), stack([b0.model] * B), b0.rule,
+                         stack([b.task for b in builts]), epochs=t.epochs,
                          n_envs=t.n_envs, n_steps=t.n_steps, seed=cfg0.seed, chunk=t.chunk,
                          progress=cfg0.progress, batched=True, batch_method=batch_method)
     jax.block_until_ready(models)
     batch_seconds = hist["train_seconds"]
     results = []
-    for b, (cfg, out, shape, env_params, m) in enumerate(zip(cfgs, outs, shapes, envs, unstack(models, B))):
+    for b, (cfg, out, built, m) in enumerate(zip(cfgs, outs, builts, unstack(models, B))):
         out.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(out / "train_state", ignore_errors=True)
         h = {k: v[:, b] for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 2}
@@ -295,7 +288,7 @@ def run_batch(cfgs: list[C.TrainConfig], out_dirs: list[str | Path] | None = Non
                  compile_seconds=hist["compile_seconds"])
         log = _History(out / "history.jsonl", 0)
         log.append(t.epochs, {k: v for k, v in h.items() if isinstance(v, np.ndarray)})
-        metrics = _finish(cfg, out, m, shape, env_params, h, C.to_dict(cfg), t_start)
+        metrics = _finish(cfg, built, out, m, h, C.to_dict(cfg), t_start)
         metrics.update(batch_size=B, batch_train_seconds=batch_seconds,
                        batch_method=resolve_batch_method(batch_method))
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

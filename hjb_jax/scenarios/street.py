@@ -39,7 +39,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from hjb_jax.compose.composer import ElementSpec, to_element_frame
-from hjb_jax.config.schema import ConfigError
+from hjb_jax.checks import ConfigError, check_nonneg, check_pair, check_positive
 from hjb_jax.element.geometry import Rectangle
 
 __all__ = [
@@ -103,26 +103,6 @@ class StreetCrossing:
     agent_radius: float = 0.1
 
 
-def _pair(name, v) -> list[float]:
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a pair of numbers (got {v!r})") from None
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name} must be a finite pair [x, y] (got {v!r})")
-    return a.tolist()
-
-
-def _pos(name, v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a number (got {v!r})") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ConfigError(f"{name} must be > 0 (got {v!r})")
-    return f
-
-
 def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> StreetCrossing:
     """Range checks; raises ``ConfigError`` with one line naming the field."""
     lanes = list(cfg.lane_y) if cfg.lane_y is not None else []
@@ -142,31 +122,27 @@ def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> 
             ok = False
         if not ok:
             raise ConfigError(f"{prefix}lane_y[{i}] must be a finite number (got {y!r})")
-    _pos(f"{prefix}car_speed", cfg.car_speed)
+    check_positive(f"{prefix}car_speed", cfg.car_speed)
     if not isinstance(cfg.cars_per_lane, (int, np.integer)) or cfg.cars_per_lane < 1:
         raise ConfigError(f"{prefix}cars_per_lane must be an integer >= 1 (got {cfg.cars_per_lane!r})")
     if not isinstance(cfg.horizon, (int, np.integer)) or cfg.horizon < 1:
         raise ConfigError(f"{prefix}horizon must be an integer >= 1 (got {cfg.horizon!r})")
-    w, hgt = _pair(f"{prefix}car_size", cfg.car_size)
-    _pos(f"{prefix}car_size[0]", w)
-    _pos(f"{prefix}car_size[1]", hgt)
-    gw, gh = _pair(f"{prefix}goal_size", cfg.goal_size)
-    _pos(f"{prefix}goal_size[0]", gw)
-    _pos(f"{prefix}goal_size[1]", gh)
-    _pair(f"{prefix}start", cfg.start)
-    _pair(f"{prefix}goal", cfg.goal)
-    gap = _pos(f"{prefix}car_gap", cfg.car_gap)
-    jit = float(cfg.car_jitter)
-    if not (math.isfinite(jit) and jit >= 0):
-        raise ConfigError(f"{prefix}car_jitter must be >= 0 (got {cfg.car_jitter!r})")
+    w, hgt = check_pair(f"{prefix}car_size", cfg.car_size)
+    check_positive(f"{prefix}car_size[0]", w)
+    check_positive(f"{prefix}car_size[1]", hgt)
+    gw, gh = check_pair(f"{prefix}goal_size", cfg.goal_size)
+    check_positive(f"{prefix}goal_size[0]", gw)
+    check_positive(f"{prefix}goal_size[1]", gh)
+    check_pair(f"{prefix}start", cfg.start)
+    check_pair(f"{prefix}goal", cfg.goal)
+    gap = check_positive(f"{prefix}car_gap", cfg.car_gap)
+    jit = check_nonneg(f"{prefix}car_jitter", cfg.car_jitter)
     if gap - 2 * jit <= w:
         raise ConfigError(f"{prefix}car_gap ({gap:g}) must exceed car_size[0] + 2 car_jitter "
                           f"({w + 2 * jit:g}) so that cars in a lane never overlap")
-    dt = _pos(f"{prefix}dt", cfg.dt)
-    _pos(f"{prefix}u_max", cfg.u_max)
-    r = float(cfg.agent_radius)
-    if not (math.isfinite(r) and r >= 0):
-        raise ConfigError(f"{prefix}agent_radius must be >= 0 (got {cfg.agent_radius!r})")
+    dt = check_positive(f"{prefix}dt", cfg.dt)
+    check_positive(f"{prefix}u_max", cfg.u_max)
+    check_nonneg(f"{prefix}agent_radius", cfg.agent_radius)
     if dt * (float(cfg.u_max) + float(cfg.car_speed)) > 0.5 * min(w, hgt):
         raise ConfigError(f"{prefix}dt ({dt:g}) is too coarse: agent and car could pass through "
                           "each other within one step")

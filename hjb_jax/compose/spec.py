@@ -1,0 +1,86 @@
+"""The description of one scene element (a primitive, its pose and world velocity), checked once."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hjb_jax.primitive.core import Primitive
+
+__all__ = ["ElementSpec"]
+
+
+def _vec2(name: str, value) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of numbers (got {value!r})") from None
+    if v.shape != (2,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be a finite pair [x, y] (got {value!r})")
+    return v
+
+
+@dataclass(frozen=True)
+class ElementSpec:
+    """One element of a scene; validated on construction (plain Python, not a pytree).
+
+    Attributes:
+        primitive: the trained element (its frame, motion, cost and domain).
+        position: (2,) world position ``p_j`` (initial position, for moving elements).
+        heading: ``theta_j`` in radians: the primitive's frame in the world.
+        velocity: (2,) constant world-frame velocity. It must equal
+            ``Rot(theta_j) primitive.velocity`` within ``tol`` (a primitive is used
+            only with the motion it was trained on, MATH.md section 6).
+        role: ``"goal"`` or ``"obstacle"``.
+        c: optional CBF rate of this obstacle (overrides the composer's ``c``).
+        name: label used in error messages.
+        tol: velocity tolerance, absolute plus relative to the speed.
+    """
+
+    primitive: Primitive
+    position: tuple = (0.0, 0.0)
+    heading: float = 0.0
+    velocity: tuple = (0.0, 0.0)
+    role: str = "obstacle"
+    c: float | None = None
+    name: str = ""
+    tol: float = 1e-3
+
+    def __post_init__(self):
+        label = self.name or self.role
+        if self.role not in ("goal", "obstacle"):
+            raise ValueError(f"element '{label}': role must be 'goal' or 'obstacle' (got {self.role!r})")
+        for f in ("velocity", "value", "policy", "domain_radius", "cost", "discount"):
+            if not hasattr(self.primitive, f):
+                raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
+                                 f"(missing {f!r}; got {type(self.primitive).__name__})")
+        pos = _vec2(f"element '{label}': position", self.position)
+        vel = _vec2(f"element '{label}': velocity", self.velocity)
+        th = float(self.heading)
+        if not math.isfinite(th):
+            raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
+        if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
+            raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
+        object.__setattr__(self, "position", tuple(pos.tolist()))
+        object.__setattr__(self, "velocity", tuple(vel.tolist()))
+        object.__setattr__(self, "heading", th)
+        trained = np.round(np.asarray(self.primitive.velocity, dtype=float), 6)
+        c, s = math.cos(th), math.sin(th)
+        local = np.array([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])  # Rot^T v
+        err = float(np.linalg.norm(local - trained))
+        if err > self.tol * (1.0 + float(np.linalg.norm(trained))):
+            hint = ""
+            sp_w, sp_t = float(np.linalg.norm(vel)), float(np.linalg.norm(trained))
+            if sp_t > 0 and abs(sp_w - sp_t) <= self.tol * (1.0 + sp_t):
+                want = math.atan2(vel[1], vel[0]) - math.atan2(trained[1], trained[0])
+                want = want % (2 * math.pi)
+                want = want - 2 * math.pi if want > math.pi + 1e-9 else want
+                hint = f"; heading={want:.6g} would match"
+            elif sp_t != sp_w:
+                hint = f"; speeds differ ({sp_w:g} vs {sp_t:g}): train a primitive for this motion"
+            raise ValueError(
+                f"element '{label}': world velocity {vel.tolist()} seen in the element frame "
+                f"(heading {th:g} rad) is {(np.round(local, 6) + 0.0).tolist()}, but its primitive was "
+                f"trained moving at {trained.tolist()}{hint}")

@@ -1,0 +1,146 @@
+"""``build(cfg)``: a valid ``TrainConfig`` turned into library objects, once.
+
+Everything after this point takes the objects; nothing downstream re-reads the
+config. The builders of the parts (``build_shape``, ``build_env``,
+``build_model``, ``build_rule``) are public for callers that need one part.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import astuple
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjb_jax.checks import ConfigError
+from hjb_jax.config.schema import ElementConfig, TrainConfig
+from hjb_jax.element import geometry
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics
+from hjb_jax.element.env import EnvParams
+from hjb_jax.learn.rules import Task, UpdateRule, first_order, maximal_subsolution, subsolution_distill
+from hjb_jax.models.base import ValueModel
+from hjb_jax.models.gp import GPModel, disc_base_points
+from hjb_jax.models.mlp import MLPModel
+from hjb_jax.reference.choice import Reference, choose_reference
+
+
+class Built(NamedTuple):
+    """The objects of one run.
+
+    Attributes:
+        shape: the element set ``S``.
+        env: the exploration task (``u_bound = env.explore_u_max``).
+        task: what the update rule sees: cost and discount.
+        model: the untrained model (``None`` for the PPO baselines, which build their own).
+        rule: the update rule (``None`` for the PPO baselines).
+        reference: the reference the primitive is measured against, or ``None``.
+        u_max: the deployment input bound.
+        role: ``goal`` | ``obstacle`` | ``element`` (library metadata).
+        eval_radius: radius of the evaluation disc.
+    """
+
+    shape: geometry.Shape
+    env: EnvParams
+    task: Task
+    model: ValueModel | None
+    rule: UpdateRule | None
+    reference: Reference | None
+    u_max: float
+    role: str
+    eval_radius: float
+
+
+def build(cfg: TrainConfig) -> Built:
+    """The objects of a validated config (``hjb_jax.config.validate``)."""
+    shape = build_shape(cfg.element)
+    env = build_env(cfg, shape)
+    task = Task(env.cost, jnp.float32(cfg.discount))
+    baseline = cfg.trainer.rule in ("ppo", "sb3_ppo")
+    ref = None if cfg.reference == "none" else choose_reference(shape, cfg.element.velocity, env.cost,
+                                                                  cfg.discount, cfg.reference)
+    return Built(shape=shape, env=env, task=task, model=None if baseline else build_model(cfg),
+                 rule=None if baseline else build_rule(cfg), reference=ref, u_max=float(cfg.u_max),
+                 role=cfg.element.role, eval_radius=float(cfg.env.eval_radius))
+
+
+def build_shape(e: ElementConfig) -> geometry.Shape:
+    """The element's shape; a bad polygon raises ``ConfigError`` naming ``element.*``."""
+    try:
+        if e.kind == "random_polygon":
+            return geometry.random_polygon(e.polygon_seed, n_vertices=e.n_vertices, radius=e.radius,
+                                           prefix="element.")
+        if e.kind == "rectangle":
+            return geometry.make_shape("rectangle", width=e.width, height=e.height, prefix="element.")
+        if e.kind == "circle":
+            return geometry.make_shape("circle", radius=e.radius, prefix="element.")
+        return geometry.make_shape("polygon", vertices=e.vertices, prefix="element.")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def build_env(cfg: TrainConfig, shape=None, exploring: bool = True) -> EnvParams:
+    """The element task; ``exploring=False`` bounds inputs by ``u_max`` instead of ``env.explore_u_max``."""
+    shape = build_shape(cfg.element) if shape is None else shape
+    ev = cfg.env
+    br = float(shape.bounding_radius())
+    if br >= ev.domain_radius:
+        raise ConfigError(f"env.domain_radius ({ev.domain_radius}) must exceed the element's "
+                          f"bounding radius ({br:.3g})")
+    return EnvParams(shape, ElementDynamics(cfg.element.velocity),
+                     Cost(cfg.cost.q, cfg.cost.r * np.eye(2)), dt=ev.dt,
+                     domain_radius=ev.domain_radius,
+                     u_bound=ev.explore_u_max if exploring else cfg.u_max,
+                     max_steps=ev.max_steps, near_fraction=ev.near_fraction, near_band=ev.near_band)
+
+
+def _gp(cfg: TrainConfig) -> GPModel:
+    m = cfg.model
+    return GPModel(disc_base_points(cfg.env.domain_radius + m.base_margin, m.spacing), m.lengthscale,
+                   jitter=m.jitter)
+
+
+def build_model(cfg: TrainConfig, key=None) -> ValueModel:
+    """The untrained GP or MLP of ``cfg.model``."""
+    if cfg.model.type == "gp":
+        return _gp(cfg)
+    key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
+    q = float(cfg.cost.q)
+    scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0
+    return MLPModel(key, cfg.model.width, cfg.model.depth, input_scale=cfg.env.domain_radius, value_scale=scale)
+
+
+_RULES: dict = {}
+
+
+def build_rule(cfg: TrainConfig) -> UpdateRule:
+    """The update rule of ``cfg.trainer.rule`` with its own settings (not the PPO baselines).
+
+    Equal settings give the same rule object, so that the compiled training program
+    (``hjb_jax.learn.train.compiled_program``) is reused across runs in one process
+    (a sweep, a batch, a test session).
+    """
+    t = cfg.trainer
+    m = cfg.model
+    key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs, cfg.seed,
+           (m.spacing, m.lengthscale, m.jitter, m.base_margin, cfg.env.domain_radius) if t.rule == "distill" else None)
+    if key not in _RULES:
+        if len(_RULES) >= 16:
+            _RULES.pop(next(iter(_RULES)))
+        _RULES[key] = _new_rule(cfg)
+    return _RULES[key]
+
+
+def _new_rule(cfg: TrainConfig) -> UpdateRule:
+    t = cfg.trainer
+    if t.rule == "maximal_subsolution":
+        return maximal_subsolution(t.subsolution)
+    if t.rule == "distill":  # the kernel basis is the GP of ``cfg.model``'s GP fields
+        return subsolution_distill(_gp(cfg), t.subsolution, t.distill, seed=cfg.seed)
+    if t.rule in ("adam", "sgd"):
+        return first_order(t.first_order, t.epochs, optimizer=t.rule)
+    raise ConfigError(f"trainer.rule={t.rule} has no update rule here (the PPO baselines train in "
+                      "hjb_jax.baselines)")

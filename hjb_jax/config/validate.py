@@ -1,0 +1,145 @@
+"""Range checks of a ``TrainConfig``: one clear line per failure, warnings for odd but legal input."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+from hjb_jax.checks import ConfigError, check_all_finite, check_finite, check_int_at_least, check_nonneg, check_positive
+from hjb_jax.config.build import build_shape
+from hjb_jax.config.schema import RULES, PPOConfig, TrainConfig
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Range checks with one clear line per failure; warnings for odd but legal input."""
+    check_all_finite(cfg)
+    e = cfg.element
+    if e.kind not in ("rectangle", "circle", "polygon", "random_polygon"):
+        raise ConfigError(f"element.kind must be rectangle, circle, polygon or random_polygon "
+                          f"(got {e.kind!r})")
+    if e.kind == "rectangle":
+        check_positive("element.width", e.width)
+        check_positive("element.height", e.height)
+    if e.kind == "circle":
+        check_positive("element.radius", e.radius)
+    if e.kind == "random_polygon":
+        check_int_at_least("element.n_vertices", e.n_vertices, 3)
+        check_positive("element.radius", e.radius)
+    if e.role not in ("goal", "obstacle", "element"):
+        raise ConfigError(f"element.role must be goal, obstacle or element (got {e.role!r})")
+    if e.kind == "polygon":  # < 3 vertices, shape (K, 2), zero area, self-intersection
+        build_shape(e)
+    try:
+        vel = np.asarray(e.velocity, dtype=float) if e.velocity is not None else None
+    except (TypeError, ValueError):
+        vel = None
+    if vel is None or vel.shape != (2,):
+        raise ConfigError(f"element.velocity must be [vx, vy] (got {e.velocity!r})")
+    for i, v in enumerate(vel):
+        check_finite(f"element.velocity[{i}]", v)
+    check_nonneg("cost.q", cfg.cost.q)
+    check_positive("cost.r", cfg.cost.r)
+    if float(cfg.cost.q) == 0.0:
+        warnings.warn("cost.q = 0 is the degenerate published cost: V = 0 is optimal "
+                      "(MATH.md section 1)", stacklevel=2)
+    check_nonneg("discount", cfg.discount)
+    check_positive("u_max", cfg.u_max)
+    ev = cfg.env
+    check_positive("env.dt", ev.dt)
+    check_int_at_least("env.max_steps", ev.max_steps, 1)
+    check_positive("env.domain_radius", ev.domain_radius)
+    check_positive("env.eval_radius", ev.eval_radius)
+    if ev.eval_radius > ev.domain_radius:
+        raise ConfigError(f"env.eval_radius must be <= env.domain_radius ({ev.domain_radius}) "
+                          f"(got {ev.eval_radius})")
+    check_positive("env.explore_u_max", ev.explore_u_max)
+    check_nonneg("env.near_band", ev.near_band)
+    if not 0.0 <= check_finite("env.near_fraction", ev.near_fraction) <= 1.0:
+        raise ConfigError(f"env.near_fraction must be in [0, 1] (got {ev.near_fraction})")
+    speed = float(np.linalg.norm(vel))
+    if speed >= cfg.u_max:
+        warnings.warn(f"element speed {speed:g} >= u_max {cfg.u_max:g}: the agent cannot outrun "
+                      "this element", stacklevel=2)
+    need = speed + math.sqrt(speed**2 + 2 * float(cfg.cost.q))
+    if ev.explore_u_max < need:
+        warnings.warn(f"env.explore_u_max = {ev.explore_u_max:g} does not cover |u*| up to {need:.3g} "
+                      "(|v| + sqrt(|v|^2 + 2q)): V will be overestimated where |u*| is larger "
+                      "(MATH.md section 2)", stacklevel=2)
+    m = cfg.model
+    if m.type not in ("gp", "mlp", "ppo"):
+        raise ConfigError(f"model.type must be gp, mlp or ppo (got {m.type!r})")
+    check_positive("model.spacing", m.spacing)
+    check_positive("model.lengthscale", m.lengthscale)
+    check_positive("model.jitter", m.jitter)
+    check_nonneg("model.base_margin", m.base_margin)
+    check_int_at_least("model.width", m.width, 1)
+    check_int_at_least("model.depth", m.depth, 1)
+    t = cfg.trainer
+    if t.rule not in RULES:
+        raise ConfigError(f"trainer.rule must be one of {', '.join(RULES)} (got {t.rule!r})")
+    if t.rule == "distill" and m.type != "mlp":
+        raise ConfigError(f"trainer.rule=distill fits an MLP: it needs model=mlp (got model.type={m.type!r})")
+    if (t.rule in ("ppo", "sb3_ppo")) != (m.type == "ppo"):
+        raise ConfigError(f"model.type = ppo goes with trainer.rule = ppo or sb3_ppo (got model.type "
+                          f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train trainer=ppo "
+                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo")
+    if t.rule in ("ppo", "sb3_ppo"):
+        validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
+    for k in ("epochs", "n_envs", "n_steps", "chunk"):
+        check_int_at_least(f"trainer.{k}", getattr(t, k), 1)
+    s, d, f = t.subsolution, t.distill, t.first_order
+    for k in ("qp_iters", "n_positivity", "max_contacts"):
+        check_int_at_least(f"trainer.subsolution.{k}", getattr(s, k), 1)
+    check_int_at_least("trainer.subsolution.actor_iters", s.actor_iters, 0)
+    check_nonneg("trainer.subsolution.ridge", s.ridge)
+    for k in ("fit_steps", "fit_batch"):
+        check_int_at_least(f"trainer.distill.{k}", getattr(d, k), 1)
+    check_positive("trainer.distill.lr", d.lr)
+    check_nonneg("trainer.distill.w_grad", d.w_grad)
+    for k in ("lr", "lr_end"):
+        check_positive(f"trainer.first_order.{k}", getattr(f, k))
+    for k in ("w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity", "push_start",
+              "push_end"):
+        check_nonneg(f"trainer.first_order.{k}", getattr(f, k))
+    check_int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
+    if cfg.reference not in ("auto", "grid", "none"):
+        raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
+    return cfg
+
+
+def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:
+    """Ranges of ``trainer.ppo`` and brax's divisibility constraint."""
+    for k in ("num_timesteps", "num_envs", "batch_size", "num_minibatches", "unroll_length",
+              "num_updates_per_batch", "num_evals"):
+        check_int_at_least(f"trainer.ppo.{k}", getattr(p, k), 1)
+    for k in ("learning_rate", "reward_scaling"):
+        check_positive(f"trainer.ppo.{k}", getattr(p, k))
+    check_nonneg("trainer.ppo.entropy_cost", p.entropy_cost)
+    for k in ("gae_lambda", "clipping_epsilon"):
+        v = check_finite(f"trainer.ppo.{k}", getattr(p, k))
+        if not 0.0 < v <= 1.0:
+            raise ConfigError(f"trainer.ppo.{k} must be in (0, 1] (got {v})")
+    if p.discounting is not None:
+        v = check_finite("trainer.ppo.discounting", p.discounting)
+        if not 0.0 < v <= 1.0:
+            raise ConfigError(f"trainer.ppo.discounting must be in (0, 1] or null (got {v})")
+    if p.exit_penalty is not None:
+        check_nonneg("trainer.ppo.exit_penalty", p.exit_penalty)
+    if p.action_bound is not None:
+        check_positive("trainer.ppo.action_bound", p.action_bound)
+    for k in ("policy_hidden", "value_hidden"):
+        sizes = getattr(p, k)
+        if not isinstance(sizes, (list, tuple)) or not sizes:
+            raise ConfigError(f"trainer.ppo.{k} must be a non-empty list of layer widths (got {sizes!r})")
+        for i, w in enumerate(sizes):
+            check_int_at_least(f"trainer.ppo.{k}[{i}]", w, 1)
+    acts = ("tanh", "relu") if sb3 else ("swish", "tanh", "relu")
+    if p.activation not in acts:
+        raise ConfigError(f"trainer.ppo.activation must be one of {', '.join(acts)} (got {p.activation!r})")
+    if not sb3 and (p.batch_size * p.num_minibatches) % p.num_envs != 0:
+        raise ConfigError(f"trainer.ppo.batch_size * trainer.ppo.num_minibatches ({p.batch_size} * "
+                          f"{p.num_minibatches}) must be divisible by trainer.ppo.num_envs ({p.num_envs}) "
+                          "(brax PPO)")
+    return p

@@ -1,0 +1,139 @@
+"""The maximal-subsolution fit of a model linear in its heads (MATH.md section 2).
+
+The critic is the *maximal subsolution* over the observed transitions: maximise
+the mean of ``V`` over the visited states subject to ``A_critic >= 0`` on every
+transition, ``V <= 0`` at every contact state and ``V >= 0`` on the visited
+states. For a model linear in its critic head (``hjb_jax.models.LinearHeads``)
+this is a convex QP (an LP plus a tiny ridge), solved exactly by the dense
+interior-point method of ``hjb_jax.learn.ipm``; unlike least squares on Eq. (6)
+it does not drift to the lower a.e. solutions when the element moves. The actor
+is then fitted to Eq. (6) with the critic fixed, by Levenberg-Marquardt (the
+residual is quadratic in the actor head).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from hjb_jax.learn.ipm import solve_qp
+from hjb_jax.models.base import LinearHeads
+
+
+def _unit_rows(A, b):
+    n = jnp.linalg.norm(A, axis=1)
+    s = jnp.where(n > 1e-12, 1.0 / jnp.maximum(n, 1e-12), 1.0)
+    return A * s[:, None], b * s
+
+
+def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity: int, max_contacts: int):
+    """The maximal-subsolution QP for ``mu_V`` (see module docstring).
+
+    Rows (all ``<=``), one set per transition i:
+        subsolution: ``-(dJ(x_i).xdot_i - lambda J(x_i)) mu_V <= C(x_i, u_i)``;
+        contact (terminated i) ``J(x_next_i) mu_V <= 0``;
+    and positivity ``-J(x_i) mu_V <= 0`` on the first ``n_positivity`` states
+    (positivity rarely binds; a subset keeps the QP small).
+    Objective: minimise ``-mean_i J(x_i) mu_V + reg/2 * mean|w| |mu_V|^2``.
+
+    The QP is assembled and solved in float64 inside a scoped ``jax.enable_x64``
+    (the rest of the program stays float32): in float32 the interior-point
+    iteration stalls from round-off near the end of the central path (measured on
+    the static rectangle: not converged, V rel. RMSE 0.6 instead of 0.03).
+
+    Returns:
+        ``(mu_v (n,) in the model's dtype, IPMResult)``.
+    """
+    out_dtype = model.critic_head.dtype
+    with jax.enable_x64(True):
+        f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
+        model64, tr64 = jax.tree.map(f64, (model, tr))
+        task64 = jax.tree.map(f64, task)
+        z, res = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
+                              whiten=model.qp_whiten)
+    return z.astype(out_dtype), res
+
+
+def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten):
+    J = model.critic_features(tr.x)
+    D = model.critic_directional(tr.x, tr.xdot)
+    A1 = -(D - task.discount * J)
+    b1 = tr.cost
+    # Contact rows: inactive padding (0 mu <= 1) where the transition did not terminate.
+    # The first ``max_contacts`` terminated transitions (static shape); padding rows
+    # ``0 mu <= 1`` fill the rest.
+    idx = jnp.argsort(~tr.terminated, stable=True)[:max_contacts]
+    term = tr.terminated[idx]
+    A2 = jnp.where(term[:, None], model.critic_features(tr.x_next[idx]), 0.0)
+    b2 = jnp.where(term, 0.0, 1.0)
+    A3 = -J[:n_positivity]
+    b3 = jnp.zeros(A3.shape[0], b1.dtype)
+    A = jnp.concatenate([A1, A2, A3])
+    b = jnp.concatenate([b1, b2, b3])
+    w = jnp.mean(J, 0)
+    if whiten:
+        # Solve in coordinates where the features on the data are orthonormal
+        # (head = T z), dropping directions the data cannot see. MLP features are
+        # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
+        # singular even in float64.
+        _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
+        keep = S > 1e-7 * S[0]
+        T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
+        A, w = A @ T, w @ T
+    A, b = _unit_rows(A, b)
+    n = w.shape[0]
+    P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(n, dtype=w.dtype)
+    res = solve_qp(P, -w, A, b, iters=iters)
+    z = T @ res.z if whiten else res.z
+    return z, res
+
+
+def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
+             max_points: int = 12000):
+    """Fit ``mu_u`` to the Eq. (6) residual with the critic fixed (Levenberg-Marquardt).
+
+    ``r_i = 1/2 (u_i - J_i mu_u)^T R (u_i - J_i mu_u) - A_critic_i``.
+    Uses the first ``max_points`` transitions (the actor has 2n parameters; more
+    points cost time and buy no accuracy). Returns ``(mu_u (n, 2), final RMS residual)``.
+    """
+    tr = jax.tree.map(lambda a: a[:max_points], tr)
+    R = task.cost.R
+    V = model.value(tr.x)
+    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
+    a_critic = tr.cost + gV - task.discount * V
+    J = model.actor_features(tr.x)
+    N, n = J.shape
+
+    def resid(mu_u):
+        us = J @ mu_u
+        du = tr.u - us
+        return 0.5 * jnp.einsum("ni,ij,nj->n", du, R, du) - a_critic, us
+
+    def body(_, mu_u):
+        r, us = resid(mu_u)
+        g = (us - tr.u) @ R.T  # dr/du*, (N, 2)
+        Jr = (J[:, :, None] * g[:, None, :]).reshape(N, 2 * n)
+        H = Jr.T @ Jr
+        lam = damping * jnp.trace(H) / (2 * n)
+        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), r @ Jr)
+        return mu_u - step.reshape(n, 2)
+
+    mu_u = jax.lax.fori_loop(0, iters, body, model.actor_head)
+    r, _ = resid(mu_u)
+    return mu_u, jnp.sqrt(jnp.mean(r**2))
+
+
+def subsolution_fit(model: LinearHeads, tr, task, s):
+    """Critic by the maximal-subsolution QP, then actor by LM, with settings ``s`` (``SubsolutionSettings``).
+
+    Returns ``(model, info)``: the model with both heads replaced, and the QP diagnostics.
+    """
+    mu_v, res = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts)
+    model = model.with_heads(critic_head=mu_v)
+    mu_u, r_rms = actor_lm(model, tr, task, s.actor_iters)
+    model = model.with_heads(actor_head=mu_u)
+    info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
+            "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
+            "qp_iterations": res.iterations}
+    return model, info
