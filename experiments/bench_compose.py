@@ -86,7 +86,7 @@ def main(argv=None) -> dict:
 
     from hjb_jax.compose import composer as Cm
     from hjb_jax.qcqp import exact as qcqp
-    from hjb_jax.scenarios import street as S
+    from hjb_jax import scenarios as S
     from hjb_jax.compose.oracle import make_oracle
     from hjb_jax.primitive.core import load_primitive
 

@@ -27,7 +27,7 @@ from hjb_jax.element.geometry import Circle, Rectangle
 from hjb_jax.models.base import ValueModel
 from hjb_jax.primitive.exact import exact_primitive
 from hjb_jax.reference import exact as ref
-from hjb_jax.scenarios import street as S
+from hjb_jax import scenarios as S
 
 CAR_V = (0.8, 0.0)
 step = jax.jit(Cm.compose_step)

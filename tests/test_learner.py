@@ -199,8 +199,7 @@ def test_small_mlp_run_gets_the_drift(small_cfg, tmp_path):
     from hjb_jax.runs.pipeline import run
 
     cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0, "model.type": "mlp",
-                       "trainer.rule": "distill", "trainer.name": "mlp", "trainer.fit_steps": 600,
-                       "trainer.lr": 3e-3})
+                       "trainer.rule": "distill", "trainer.name": "mlp", "trainer.distill.fit_steps": 600})
     m = run(cfg, tmp_path)
     assert m["reference"] == "exact_moving"
     assert m["value_rel_rmse"] <= 0.15, m

@@ -34,7 +34,7 @@ def _setup():
     cfg = C.TrainConfig()
     cfg.model.spacing = 1.0
     cfg.trainer.n_envs, cfg.trainer.n_steps = 150, 30
-    cfg.trainer.n_positivity, cfg.trainer.max_contacts = 300, 500
+    cfg.trainer.subsolution.n_positivity, cfg.trainer.subsolution.max_contacts = 300, 500
     C.validate(cfg)
     shape = C.build_shape(cfg.element)
     env = C.build_env(cfg, shape)

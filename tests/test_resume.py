@@ -71,8 +71,8 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
 
 def test_nan_stops_with_epoch_and_term_and_keeps_checkpoint(tmp_path):
     out = tmp_path / "nan"
-    cmd = [sys.executable, "-m", "hjb_jax.cli.train", "model=mlp", "trainer.rule=sgd", "trainer.lr=1e12",
-           "trainer.lr_end=1e12", "trainer.epochs=40", "trainer.n_envs=16", "trainer.n_steps=8",
+    cmd = [sys.executable, "-m", "hjb_jax.cli.train", "model=mlp", "trainer.rule=sgd", "trainer.first_order.lr=1e12",
+           "trainer.first_order.lr_end=1e12", "trainer.epochs=40", "trainer.n_envs=16", "trainer.n_steps=8",
            "trainer.chunk=1", "checkpoint_every=1", "progress=false", "figures=false", f"out_dir={out}"]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 3, r.stderr[-2000:]
@@ -107,9 +107,9 @@ def test_roundtrip_and_refusals(tmp_path):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # A run config that changes the parameters is refused, naming the key; out_dir/progress are not.
     other = json.loads(json.dumps(cfg))
-    other["trainer"]["lr"] = 0.5
+    other["trainer"]["first_order"]["lr"] = 0.5
     other["out_dir"] = "elsewhere"
-    with pytest.raises(CheckpointError, match="trainer.lr"):
+    with pytest.raises(CheckpointError, match="trainer.first_order.lr"):
         load_train_state(tmp_path, st, config=other)
     ok = json.loads(json.dumps(cfg))
     ok["out_dir"], ok["progress"] = "elsewhere", False

@@ -68,7 +68,9 @@ CASES = [  # (overrides, text the one-line message must contain)
     (dict(element__velocity=[NAN, 0.0]), "element.velocity must be finite"),
     (dict(element__velocity=[1.0, 2.0, 3.0]), "element.velocity must be [vx, vy]"),
     (dict(element__velocity="fast"), "element.velocity must be [vx, vy]"),
-    (dict(trainer__lr=NAN), "trainer.lr must be finite"),
+    (dict(trainer__first_order__lr=NAN), "trainer.first_order.lr must be finite"),
+    (dict(trainer__subsolution__qp_iters=0), "trainer.subsolution.qp_iters must be an integer >= 1"),
+    (dict(trainer__distill__fit_batch=0), "trainer.distill.fit_batch must be an integer >= 1"),
     (dict(trainer__epochs=0), "trainer.epochs must be an integer >= 1"),
     (dict(model__spacing=0.0), "model.spacing must be > 0"),
     # NaN in a field the kind does not read is still an error ("anywhere in a config")
@@ -294,11 +296,11 @@ def test_cli_refused_config_keeps_an_existing_run(tmp_path, finished):
 def test_config_diff_names_keys_and_values():
     a = C.to_dict(C.TrainConfig())
     b = C.to_dict(C.TrainConfig())
-    b["trainer"]["lr"] = 0.5
+    b["trainer"]["first_order"]["lr"] = 0.5
     b["element"]["width"] = 3.0
     b["out_dir"] = "elsewhere"
     assert C.diff(a, a) == []
-    assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.lr", a["trainer"]["lr"], 0.5)]
+    assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.first_order.lr", a["trainer"]["first_order"]["lr"], 0.5)]
     assert ("out_dir", a["out_dir"], "elsewhere") in C.diff(a, b)
 
 

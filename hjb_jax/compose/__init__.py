@@ -3,6 +3,7 @@
 Layer 5: imports ``element``, ``models``, ``qcqp`` and ``primitive``.
 """
 
-from hjb_jax.compose.composer import ComposeInfo, Composer, ElementSpec, compose_step, make_composer
+from hjb_jax.compose.composer import ComposeInfo, Composer, compose_step, make_composer
+from hjb_jax.compose.spec import ElementSpec
 
 __all__ = ["ComposeInfo", "Composer", "ElementSpec", "compose_step", "make_composer"]

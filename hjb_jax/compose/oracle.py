@@ -19,7 +19,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from hjb_jax.compose.composer import ComposeInfo, rot, to_element_frame
+from hjb_jax.compose.composer import ComposeInfo
+from hjb_jax.compose.frames import rot, to_element_frame
 from hjb_jax.qcqp import exact as qcqp
 
 __all__ = ["Oracle", "make_oracle", "oracle_step"]

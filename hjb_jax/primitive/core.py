@@ -14,9 +14,6 @@ and is written atomically (to a temporary sibling, then renamed).
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +27,7 @@ from hjb_jax.element.cost import Cost
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.models.ppo import PPOModel
+from hjb_jax.storage import array_leaves, fill_leaves, read_arrays, write_arrays, write_json
 
 FORMAT_VERSION = 1
 
@@ -113,43 +111,26 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
     through ``os.replace``) is the commit marker; a directory without it is not a
     primitive. Other files in ``directory`` are left alone.
     """
-    import orbax.checkpoint as ocp
-
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".model.tmp-", dir=directory))
-    try:
-        leaves = jax.tree.leaves(eqx.filter(prim.model, eqx.is_array))
-        arrays = {f"a{i:03d}": np.asarray(v) for i, v in enumerate(leaves)}
-        with ocp.StandardCheckpointer() as ckpt:
-            ckpt.save(tmp / "model", arrays)
-            ckpt.wait_until_finished()
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "kind": prim.kind,
-            "shape": geometry.shape_to_dict(prim.shape),
-            "velocity": np.asarray(prim.velocity).tolist(),
-            "cost": {"q": float(prim.cost.q), "R": np.asarray(prim.cost.R).tolist(),
-                     "u_c": np.asarray(prim.cost.u_c).tolist()},
-            "discount": float(prim.discount),
-            "domain_radius": float(prim.domain_radius),
-            "u_max": float(prim.u_max),
-            "model": model_spec(prim.model),
-            "n_leaves": len(arrays),
-            "config": config or {},
-            "metrics": metrics or {},
-        }
-        meta_tmp = tmp / "primitive.json"
-        meta_tmp.write_text(json.dumps(meta, indent=2))
-        final = directory / "model"
-        if final.exists():
-            old = directory / f".model.old-{os.getpid()}"
-            os.replace(final, old)
-            shutil.rmtree(old, ignore_errors=True)
-        os.replace(tmp / "model", final)
-        os.replace(meta_tmp, directory / "primitive.json")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    arrays = array_leaves(prim.model)
+    write_arrays(directory / "model", arrays, digits=3)
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "kind": prim.kind,
+        "shape": geometry.shape_to_dict(prim.shape),
+        "velocity": np.asarray(prim.velocity).tolist(),
+        "cost": {"q": float(prim.cost.q), "R": np.asarray(prim.cost.R).tolist(),
+                 "u_c": np.asarray(prim.cost.u_c).tolist()},
+        "discount": float(prim.discount),
+        "domain_radius": float(prim.domain_radius),
+        "u_max": float(prim.u_max),
+        "model": model_spec(prim.model),
+        "n_leaves": len(arrays),
+        "config": config or {},
+        "metrics": metrics or {},
+    }
+    write_json(directory / "primitive.json", json.dumps(meta, indent=2))
     return directory
 
 
@@ -185,8 +166,6 @@ def _check_meta(path, meta: dict, arrays) -> None:
 
 def load_primitive(directory) -> Primitive:
     """Read a primitive written by ``save_primitive`` (or ``hjb-train``)."""
-    import orbax.checkpoint as ocp
-
     d = Path(directory)
     meta_path = d / "primitive.json"
     if not meta_path.is_file():
@@ -201,14 +180,11 @@ def load_primitive(directory) -> Primitive:
             f"{meta_path}: format_version {ver!r} is not supported (this hjb_jax reads {FORMAT_VERSION})")
     try:
         skel = _skeleton(meta["model"])
-        leaves, treedef = jax.tree.flatten(eqx.filter(skel, eqx.is_array))
-        if len(leaves) != meta["n_leaves"]:
-            raise PrimitiveLoadError(f"{d}: model has {meta['n_leaves']} arrays, expected {len(leaves)}")
-        target = {f"a{i:03d}": np.zeros(v.shape, v.dtype) for i, v in enumerate(leaves)}
-        with ocp.StandardCheckpointer() as ckpt:
-            arrays = ckpt.restore((d / "model").absolute(), target)
-        new = [jnp.asarray(arrays[f"a{i:03d}"]) for i in range(len(leaves))]
-        model = eqx.combine(jax.tree.unflatten(treedef, new), skel)
+        like = array_leaves(skel)
+        if len(like) != meta["n_leaves"]:
+            raise PrimitiveLoadError(f"{d}: model has {meta['n_leaves']} arrays, expected {len(like)}")
+        new = read_arrays(d / "model", like, digits=3)
+        model = fill_leaves(skel, new, str(d))
         shape = geometry.shape_from_dict(meta["shape"])
         c = meta["cost"]
         _check_meta(meta_path, meta, new)

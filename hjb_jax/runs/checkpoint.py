@@ -19,15 +19,10 @@ epoch keys derive from the seed alone (``hjb_jax.learn.train``).
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import numpy as np
+from hjb_jax.storage import array_leaves, fill_leaves, read_arrays, write_arrays, write_json
 
 FORMAT_VERSION = 1
 KEEP = 2
@@ -39,34 +34,17 @@ class CheckpointError(ValueError):
     """A train-state checkpoint is missing, corrupted, of another version or of another run."""
 
 
-def _arrays(tree) -> list[np.ndarray]:
-    return [np.asarray(v) for v in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
-
-
 def save_train_state(run_dir, state, *, config: dict, seconds: float = 0.0) -> Path:
     """Write ``state`` (a ``TrainState``) under ``run_dir/train_state``; returns its directory."""
-    import orbax.checkpoint as ocp
-
     root = Path(run_dir).absolute() / "train_state"
     root.mkdir(parents=True, exist_ok=True)
     epoch = int(state.epoch)
     name = f"epoch_{epoch:06d}"
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
-    try:
-        arrays = {f"a{i:04d}": v for i, v in enumerate(_arrays(state))}
-        with ocp.StandardCheckpointer() as ckpt:
-            ckpt.save(tmp / "arrays", arrays)
-            ckpt.wait_until_finished()
-        final = root / name
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp / "arrays", final)
-        meta = {"format_version": FORMAT_VERSION, "epoch": epoch, "dir": name, "n_arrays": len(arrays),
-                "seconds": float(seconds), "config": config}
-        (tmp / "latest.json").write_text(json.dumps(meta, indent=2))
-        os.replace(tmp / "latest.json", root / "latest.json")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    arrays = array_leaves(state)
+    write_arrays(root / name, arrays, digits=4)
+    meta = {"format_version": FORMAT_VERSION, "epoch": epoch, "dir": name, "n_arrays": len(arrays),
+            "seconds": float(seconds), "config": config}
+    write_json(root / "latest.json", json.dumps(meta, indent=2))
     # Keep the newest KEEP checkpoints (the one just committed is always kept).
     old = sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith("epoch_"))
     for p in old[:-KEEP]:
@@ -104,8 +82,6 @@ def load_train_state(run_dir, like, *, config: dict | None = None):
     Returns:
         ``(state, meta)``; raises ``CheckpointError`` when there is no usable checkpoint.
     """
-    import orbax.checkpoint as ocp
-
     meta = latest_meta(run_dir)
     root = Path(run_dir) / "train_state"
     if meta is None:
@@ -117,25 +93,19 @@ def load_train_state(run_dir, like, *, config: dict | None = None):
              for k, a, b in diff(meta.get("config", {}), config, ignore=_NEUTRAL)]
         if d:
             raise CheckpointError(f"{root}: written by a different run config: " + "; ".join(d[:3]))
-    dyn, static = eqx.partition(like, eqx.is_array)
-    leaves, treedef = jax.tree.flatten(dyn)
-    if meta.get("n_arrays") != len(leaves):
+    like_arrays = array_leaves(like)
+    if meta.get("n_arrays") != len(like_arrays):
         raise CheckpointError(f"{root}: {meta.get('n_arrays')} arrays in the checkpoint, the model and "
-                              f"update rule need {len(leaves)}")
-    target = {f"a{i:04d}": np.zeros(v.shape, v.dtype) for i, v in enumerate(leaves)}
+                              f"update rule need {len(like_arrays)}")
     try:
-        with ocp.StandardCheckpointer() as ckpt:
-            arrays = ckpt.restore((root / meta["dir"]).absolute(), target)
+        arrays = read_arrays(root / meta["dir"], like_arrays, digits=4)
     except Exception as e:  # orbax / tensorstore errors on truncated or corrupted data
         raise CheckpointError(f"{root / meta.get('dir', '?')}: cannot read the checkpoint "
                               f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    new = []
-    for i, ref in enumerate(leaves):
-        a = np.asarray(arrays[f"a{i:04d}"])
-        if a.shape != ref.shape:
-            raise CheckpointError(f"{root}: array {i} has shape {a.shape}, expected {ref.shape}")
-        new.append(jnp.asarray(a, ref.dtype))
-    state = eqx.combine(jax.tree.unflatten(treedef, new), static)
+    try:
+        state = fill_leaves(like, arrays, str(root))
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
     if int(state.epoch) != int(meta["epoch"]):
         raise CheckpointError(f"{root}: latest.json says epoch {meta['epoch']}, the arrays say "
                               f"{int(state.epoch)}")

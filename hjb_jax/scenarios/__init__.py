@@ -1,4 +1,26 @@
-"""Scenes for the composed navigator: the street crossing, closed-loop rollouts, metrics.
+"""Scenes for the composed navigator (layer 6): the street crossing (``street``), closed-loop
+rollouts (``rollout``), their scores (``metrics``) and the step timer (``timing``).
 
 Layer 6: imports ``element`` and ``compose``.
 """
+
+from hjb_jax.scenarios.metrics import cbf_violations, episode_metrics
+from hjb_jax.scenarios.rollout import Episode, rollout, rollout_batch
+from hjb_jax.scenarios.street import (
+                                      COLLISION,
+                                      RUNNING,
+                                      SUCCESS,
+                                      Scene,
+                                      StreetCrossing,
+                                      car_positions,
+                                      clearance,
+                                      element_specs,
+                                      initial_cars,
+                                      street_scene,
+                                      validate_street_crossing,
+)
+from hjb_jax.scenarios.timing import time_step_us
+
+__all__ = ["COLLISION", "RUNNING", "SUCCESS", "Episode", "Scene", "StreetCrossing", "car_positions", "cbf_violations",
+           "clearance", "element_specs", "episode_metrics", "initial_cars", "rollout", "rollout_batch",
+           "street_scene", "time_step_us", "validate_street_crossing"]

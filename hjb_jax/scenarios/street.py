@@ -1,4 +1,4 @@
-"""Closed-loop scenarios: the street crossing with two-way traffic, rollouts, metrics.
+"""The street crossing with two-way traffic: its settings, the world pytree and the traffic.
 
 A :class:`Scene` is a pytree of the true world: car geometry, poses and
 constant velocities, the goal, the agent (a disc of radius ``agent_radius``,
@@ -9,11 +9,8 @@ cars' current positions (as a sensor would give them), through
     controller.step(agent_pos (2,), car_positions (J, 2)) -> (u (2,), ComposeInfo)
 
 which both :class:`hjb_jax.compose.composer.Composer` (learned, model-free) and
-:class:`hjb_jax.compose.oracle.Oracle` (model-based) implement.
-
-:func:`rollout` is one ``lax.scan`` over time; :func:`rollout_batch` vmaps it
-over seeds (one jit boundary). :func:`episode_metrics` turns a batch of
-episodes into the numbers reported by ``hjb-compose``.
+:class:`hjb_jax.compose.oracle.Oracle` (model-based) implement
+(``hjb_jax.scenarios.rollout`` runs them, ``hjb_jax.scenarios.metrics`` scores them).
 
 Street crossing (defaults, after the paper's figure): the agent starts at
 (0, 0), the 2x2 goal square is centred at (0, 10) across the street, and 4x2
@@ -28,38 +25,21 @@ per lane and a jitter per car.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from hjb_jax.compose.composer import ElementSpec, to_element_frame
 from hjb_jax.checks import ConfigError, check_nonneg, check_pair, check_positive
+from hjb_jax.compose.frames import to_element_frame
+from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.geometry import Rectangle
 
-__all__ = [
-    "COLLISION",
-    "RUNNING",
-    "SUCCESS",
-    "Episode",
-    "Scene",
-    "StreetCrossing",
-    "car_positions",
-    "clearance",
-    "element_specs",
-    "episode_metrics",
-    "initial_cars",
-    "rollout",
-    "rollout_batch",
-    "street_scene",
-    "time_step_us",
-    "validate_street_crossing",
-]
+__all__ = ["COLLISION", "RUNNING", "SUCCESS", "Scene", "StreetCrossing", "car_positions", "clearance",
+           "element_specs", "initial_cars", "street_scene", "validate_street_crossing"]
 
 RUNNING, SUCCESS, COLLISION = 0, 1, 2
 
@@ -257,144 +237,3 @@ def clearance(scene: Scene, agent_pos: Float[Array, " 2"], cars: Float[Array, "J
 
 
 # ----------------------------------------------------------------------------- rollouts
-class Episode(NamedTuple):
-    """One closed-loop episode (leading axis: seeds, under :func:`rollout_batch`).
-
-    Attributes:
-        agent: (T+1, 2) agent positions (frozen after termination).
-        cars: (T+1, J, 2) true car positions.
-        u: (T, 2) inputs (0 after termination).
-        h: (T, J) the controller's own safety values ``h_j`` at step k.
-        active: (T, J) the controller's active obstacles at step k.
-        feasible: (T,) QP feasibility at step k.
-        clearance: (T+1,) ``min_j sdf_j - agent_radius``.
-        alive: (T,) bool, step k was taken (the episode had not ended before it).
-        status: () 0 timeout, 1 success, 2 collision.
-        steps: () steps taken until termination (T on timeout).
-    """
-
-    agent: Float[Array, "T1 2"]
-    cars: Float[Array, "T1 J 2"]
-    u: Float[Array, "T 2"]
-    h: Float[Array, "T J"]
-    active: Bool[Array, "T J"]
-    feasible: Bool[Array, " T"]
-    clearance: Float[Array, " T1"]
-    alive: Bool[Array, " T"]
-    status: Int[Array, ""]
-    steps: Int[Array, ""]
-
-
-def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
-    """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
-
-    The controller sees the agent position and the cars' current positions only.
-    The agent moves exactly (single integrator, zero-order hold); a collision or
-    reaching the goal square (agent centre inside) ends the episode, a collision
-    taking precedence when both happen in the same step.
-    """
-    cars0 = initial_cars(scene, key)
-    dt = scene.dt
-
-    def body(carry, k):
-        pos, status, steps = carry
-        t = k.astype(jnp.float32) * dt
-        cars = car_positions(scene, cars0, t)
-        u, info = controller.step(pos, cars)
-        running = status == RUNNING
-        u = jnp.where(running, u, 0.0)
-        new_pos = pos + dt * u
-        cars_next = car_positions(scene, cars0, t + dt)
-        clear = clearance(scene, new_pos, cars_next)
-        reached = scene.goal_shape.sdf(new_pos - scene.goal_position) <= 0.0
-        outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
-        new_status = jnp.where(running, outcome, status)
-        steps = jnp.where(running, k + 1, steps)
-        rec = (new_pos, cars_next, u, info.h, info.active, info.feasible, clear, running)
-        return (new_pos, new_status, steps), rec
-
-    init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
-    (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
-    pos, cars, u, h, active, feas, clear, alive = rec
-    return Episode(
-        agent=jnp.concatenate([scene.start[None], pos]),
-        cars=jnp.concatenate([cars0[None], cars]),
-        u=u, h=h, active=active, feasible=feas,
-        clearance=jnp.concatenate([clearance(scene, scene.start, cars0)[None], clear]),
-        alive=alive, status=status, steps=steps)
-
-
-@eqx.filter_jit
-def rollout_batch(scene: Scene, controller, keys: PRNGKeyArray) -> Episode:
-    """:func:`rollout` vmapped over a batch of keys (one per seed); jitted."""
-    return jax.vmap(lambda k: rollout(scene, controller, k))(keys)
-
-
-# ----------------------------------------------------------------------------- metrics
-def cbf_violations(ep: Episode, c: np.ndarray, dt: float, tol: float) -> np.ndarray:
-    """Per step, whether the discrete CBF condition failed; (B, T-1) bool.
-
-    Step ``k`` (with step ``k+1`` also taken) fails when some obstacle ``j``
-    active at both ``k`` and ``k+1`` has ``h_{k+1} < (1 - c_j dt) h_k - tol``: the
-    forward-Euler form of ``hdot >= -c h``, on the controller's own ``h``.
-    """
-    h, a, alive = np.asarray(ep.h), np.asarray(ep.active), np.asarray(ep.alive)
-    both = a[:, :-1] & a[:, 1:] & alive[:, 1:, None]
-    bad = h[:, 1:] < (1.0 - np.asarray(c) * dt) * h[:, :-1] - tol
-    return np.any(both & bad, axis=-1) & alive[:, 1:]
-
-
-def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[str, Any]:
-    """Success / collision / timeout rates and safety statistics of a batch of episodes.
-
-    Keys: episodes, success_rate, collision_rate, timeout_rate, min_clearance
-    (smallest agent-car gap over all episodes and steps), mean_min_clearance
-    (mean over episodes of each episode's smallest gap), mean_steps_to_goal
-    (successful episodes; None if none), cbf_violation_rate (see
-    :func:`cbf_violations`; over steps whose successor was taken), cbf_tol,
-    infeasible_rate (QP reported infeasible, over steps taken).
-    """
-    status = np.asarray(ep.status)
-    B = status.shape[0]
-    alive = np.asarray(ep.alive)
-    # clearance index k+1 belongs to step k; index 0 is the start
-    clear = np.asarray(ep.clearance)
-    mask = np.concatenate([np.ones((B, 1), bool), alive], axis=1)
-    cl = np.where(mask, clear, np.inf)
-    per_ep = cl.min(axis=1)
-    succ = status == SUCCESS
-    viol = cbf_violations(ep, c, dt, cbf_tol)
-    n_pairs = int(alive[:, 1:].sum())
-    feas = np.asarray(ep.feasible)
-    steps = np.asarray(ep.steps)
-    return {
-        "episodes": int(B),
-        "success_rate": float(succ.mean()),
-        "collision_rate": float((status == COLLISION).mean()),
-        "timeout_rate": float((status == RUNNING).mean()),
-        "min_clearance": float(per_ep.min()),
-        "mean_min_clearance": float(per_ep.mean()),
-        "mean_steps_to_goal": float(steps[succ].mean()) if succ.any() else None,
-        "cbf_violation_rate": float(viol.sum() / max(n_pairs, 1)),
-        "cbf_tol": float(cbf_tol),
-        "infeasible_rate": float((~feas & alive).sum() / max(int(alive.sum()), 1)),
-    }
-
-
-def time_step_us(controller, agent_pos, cars, n: int = 500, warmup: int = 20) -> dict[str, float]:
-    """Wall time of one jitted ``controller.step`` call (microseconds): p50 and p99 over
-    ``n`` calls, each synchronised with ``block_until_ready``. The controller is closed
-    over (its arrays are compile-time constants, as in a deployed controller); only the
-    agent and car positions are arguments. Not jittable (it is the timer)."""
-    f = jax.jit(lambda a, e: controller.step(a, e)[0])
-    agent_pos, cars = jnp.asarray(agent_pos, jnp.float32), jnp.asarray(cars, jnp.float32)
-    for _ in range(warmup):
-        jax.block_until_ready(f(agent_pos, cars))
-    ts = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(agent_pos, cars))
-        ts[i] = time.perf_counter() - t0
-    ts *= 1e6
-    return {"p50": float(np.median(ts)), "p99": float(np.percentile(ts, 99)),
-            "mean": float(ts.mean()), "n": int(n)}

@@ -1,0 +1,90 @@
+"""Closed-loop episodes of a controller in a scene: one ``lax.scan`` over time, vmapped over seeds."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from hjb_jax.scenarios.street import COLLISION, RUNNING, SUCCESS, Scene, car_positions, clearance, initial_cars
+
+__all__ = ["Episode", "rollout", "rollout_batch"]
+
+
+class Episode(NamedTuple):
+    """One closed-loop episode (leading axis: seeds, under :func:`rollout_batch`).
+
+    Attributes:
+        agent: (T+1, 2) agent positions (frozen after termination).
+        cars: (T+1, J, 2) true car positions.
+        u: (T, 2) inputs (0 after termination).
+        h: (T, J) the controller's own safety values ``h_j`` at step k.
+        active: (T, J) the controller's active obstacles at step k.
+        feasible: (T,) QP feasibility at step k.
+        clearance: (T+1,) ``min_j sdf_j - agent_radius``.
+        alive: (T,) bool, step k was taken (the episode had not ended before it).
+        status: () 0 timeout, 1 success, 2 collision.
+        steps: () steps taken until termination (T on timeout).
+    """
+
+    agent: Float[Array, "T1 2"]
+    cars: Float[Array, "T1 J 2"]
+    u: Float[Array, "T 2"]
+    h: Float[Array, "T J"]
+    active: Bool[Array, "T J"]
+    feasible: Bool[Array, " T"]
+    clearance: Float[Array, " T1"]
+    alive: Bool[Array, " T"]
+    status: Int[Array, ""]
+    steps: Int[Array, ""]
+
+
+def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
+    """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
+
+    The controller sees the agent position and the cars' current positions only.
+    The agent moves exactly (single integrator, zero-order hold); a collision or
+    reaching the goal square (agent centre inside) ends the episode, a collision
+    taking precedence when both happen in the same step.
+    """
+    cars0 = initial_cars(scene, key)
+    dt = scene.dt
+
+    def body(carry, k):
+        pos, status, steps = carry
+        t = k.astype(jnp.float32) * dt
+        cars = car_positions(scene, cars0, t)
+        u, info = controller.step(pos, cars)
+        running = status == RUNNING
+        u = jnp.where(running, u, 0.0)
+        new_pos = pos + dt * u
+        cars_next = car_positions(scene, cars0, t + dt)
+        clear = clearance(scene, new_pos, cars_next)
+        reached = scene.goal_shape.sdf(new_pos - scene.goal_position) <= 0.0
+        outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
+        new_status = jnp.where(running, outcome, status)
+        steps = jnp.where(running, k + 1, steps)
+        rec = (new_pos, cars_next, u, info.h, info.active, info.feasible, clear, running)
+        return (new_pos, new_status, steps), rec
+
+    init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
+    (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
+    pos, cars, u, h, active, feas, clear, alive = rec
+    return Episode(
+        agent=jnp.concatenate([scene.start[None], pos]),
+        cars=jnp.concatenate([cars0[None], cars]),
+        u=u, h=h, active=active, feasible=feas,
+        clearance=jnp.concatenate([clearance(scene, scene.start, cars0)[None], clear]),
+        alive=alive, status=status, steps=steps)
+
+
+@eqx.filter_jit
+def rollout_batch(scene: Scene, controller, keys: PRNGKeyArray) -> Episode:
+    """:func:`rollout` vmapped over a batch of keys (one per seed); jitted."""
+    return jax.vmap(lambda k: rollout(scene, controller, k))(keys)
+
+
+# ----------------------------------------------------------------------------- metrics
