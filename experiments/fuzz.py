@@ -15,9 +15,9 @@ Controller: the learned composer of :mod:`hjb_jax.compose.composer` (default par
 With ``--primitives DIR`` (holding ``goal/`` and ``obstacle/`` written by hjb-train)
 every obstacle uses the trained car primitive, so its size and speed are those the
 primitive was trained with (poses, headings and counts stay random). Without it
-every obstacle gets an *exact* primitive (the closed-form V, u* of MATH.md Eq. (9)
-for its own size and speed; a traced pytree, so 1,000 different scenes share one
-compile).
+every obstacle gets an *exact* primitive (:mod:`hjb_jax.primitive.exact`: the
+closed-form V, u* of MATH.md Eq. (9) for its own size and speed; a traced pytree,
+so 1,000 different scenes share one compile).
 
 Counts (JSON to ``--out`` and a printed table): steps with any NaN/inf in ``u`` or
 in the composer's ``ComposeInfo`` (must be 0), steps with ``|u| > u_max``, CBF
@@ -52,40 +52,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax.compose import composer as Cm
-from hjb_jax.reference import exact as ref
-from hjb_jax.element.cost import Cost
 from hjb_jax.element.geometry import Rectangle
-from hjb_jax.primitive.core import Primitive, load_primitive
-from hjb_jax.scenarios.street import cbf_violations
+from hjb_jax.primitive.core import load_primitive
+from hjb_jax.primitive.exact import exact_primitive
+from hjb_jax.scenarios.metrics import cbf_violations
 
 U_MAX, DT, AGENT_RADIUS, C_CBF = 1.0, 0.1, 0.1, 1.0
 PARK = 1e4  # parked obstacles sit this far away (inactive: outside every trusted disc)
 U_TOL = 1e-5
 
 
-class ExactModel(eqx.Module):
-    """Closed-form V and u* of Eq. (9) (lambda = 0; Eq. (8) at v = 0) for a rectangle."""
-
-    shape: Rectangle
-    velocity: jax.Array
-    q: jax.Array
-
-    def value_policy(self, x):
-        return ref.exact_moving(self.shape, self.velocity, self.q, x)
-
-    def value(self, x):
-        return self.value_policy(x)[0]
-
-    def policy(self, x):
-        return self.value_policy(x)[1]
-
-
-def exact_primitive(width, height, speed, q=0.5, domain_radius=5.5, kind="obstacle") -> Primitive:
-    shape = Rectangle(width, height)
-    v = jnp.asarray([speed, 0.0], jnp.float32)
-    return Primitive(model=ExactModel(shape, v, jnp.float32(q)), shape=shape, velocity=v, cost=Cost(q),
-                     discount=jnp.float32(0.0), domain_radius=jnp.float32(domain_radius),
-                     u_max=jnp.float32(U_MAX), kind=kind)
+def exact(width, height, speed, kind="obstacle"):
+    """An exact primitive (Eq. (9), lambda = 0) whose size and speed stay live leaves:
+    ``method="exact_moving"`` even at speed 0, so ``composers`` can set them per scene."""
+    return exact_primitive(Rectangle(width, height), (speed, 0.0), q=0.5, discount=0.0, domain_radius=5.5,
+                           u_max=U_MAX, kind=kind, method="exact_moving")
 
 
 # ----------------------------------------------------------------------------- scenes
@@ -127,8 +108,8 @@ def composers(sc: dict, J: int, prims: tuple | None):
     """One Composer pytree with a leading scene axis on every leaf that varies."""
     n = sc["start"].shape[0]
     if prims is None:
-        goal = exact_primitive(2.0, 2.0, 0.0, kind="goal")
-        obstacles = [exact_primitive(1.0, 1.0, 0.0) for _ in range(J)]  # one group each
+        goal = exact(2.0, 2.0, 0.0, kind="goal")
+        obstacles = [exact(1.0, 1.0, 0.0) for _ in range(J)]  # one group each
     else:
         goal, car = prims
         obstacles = [car] * J  # one group, evaluated batched
@@ -143,11 +124,13 @@ def composers(sc: dict, J: int, prims: tuple | None):
     if prims is None:
         for j, g in enumerate(batched.groups):
             (k,) = g.index
+            vel = f32(np.stack([sc["speed"][:, k], 0 * sc["speed"][:, k]], -1))
             batched = eqx.tree_at(
                 lambda c, j=j: (c.groups[j].heading, c.groups[j].primitive.model.shape.half_extents,
-                                c.groups[j].primitive.shape.half_extents, c.groups[j].primitive.model.velocity),
+                                c.groups[j].primitive.shape.half_extents, c.groups[j].primitive.model.velocity,
+                                c.groups[j].primitive.velocity),
                 batched, (f32(sc["heading"][:, k:k + 1]), f32(0.5 * sc["size"][:, k]),
-                          f32(0.5 * sc["size"][:, k]), f32(np.stack([sc["speed"][:, k], 0 * sc["speed"][:, k]], -1))))
+                          f32(0.5 * sc["size"][:, k]), vel, vel))
     else:
         (g,) = batched.groups
         batched = eqx.tree_at(lambda c: c.groups[0].heading, batched, f32(sc["heading"][:, list(g.index)]))
