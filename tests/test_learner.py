@@ -14,10 +14,10 @@ import pytest
 
 from hjb_jax.element import env as envlib
 from hjb_jax.element import geometry
-from hjb_jax.reference import exact as ref
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.dynamics import ElementDynamics
 from hjb_jax.primitive.core import PrimitiveLoadError, load_primitive
+from hjb_jax.reference import exact as ref
 
 
 def _params(w=4.0, h=2.0, v=(0.0, 0.0)):
@@ -112,17 +112,87 @@ def test_learned_value_is_nonnegative_and_zero_on_contact(static_run):
     assert np.percentile(V, 95) > 2.0
 
 
-def test_primitive_round_trip_is_exact_and_jittable(static_run):
-    _, out, _ = static_run
+def _in_memory_primitive(model_type):
+    """An untrained but non-trivial Primitive of each model type: random weights (none equal to
+    the loader's skeleton), a non-standard cost, and every metadata field off its default."""
+    from hjb_jax.models.gp import GPModel
+    from hjb_jax.models.mlp import MLPModel
+    from hjb_jax.models.ppo import PPOModel
+    from hjb_jax.primitive.core import Primitive
+
+    k = jax.random.split(jax.random.PRNGKey(11), 8)
+    if model_type == "gp":
+        base = jax.random.uniform(k[0], (40, 2), minval=-6.0, maxval=6.0)
+        model = GPModel(base, 0.9, mu_v=jax.random.uniform(k[1], (40,), maxval=4.0),
+                        mu_u=jax.random.normal(k[2], (40, 2)))
+        shape = geometry.Polygon([[0.0, 0.0], [2.13, 0.0], [2.13, 1.07], [1.01, 0.43], [0.0, 1.07]])
+    elif model_type == "mlp":
+        model = MLPModel(k[3], width=8, depth=2, input_scale=4.0, value_scale=3.0)
+        shape = geometry.Circle(1.33)
+    else:
+        sizes = ([2, 8, 4], [2, 8, 1])
+        w = lambda key, s: [jax.random.normal(kk, (a, b)) for kk, a, b in  # noqa: E731
+                            zip(jax.random.split(key, len(s) - 1), s[:-1], s[1:])]
+        b = lambda key, s: [jax.random.normal(kk, (n,)) for kk, n in zip(jax.random.split(key, len(s) - 1), s[1:])]  # noqa: E731
+        model = PPOModel([0.3, -0.2], [2.0, 1.5], w(k[4], sizes[1]), b(k[5], sizes[1]), w(k[6], sizes[0]),
+                         b(k[7], sizes[0]), 1.7, reward_scaling=0.5, activation="tanh", squash="clip")
+        shape = geometry.Rectangle(3.05, 1.23)
+    cost = Cost(0.7, [[1.5, 0.2], [0.2, 0.8]], [0.1, -0.3])
+    return Primitive(model=model, shape=shape, velocity=jnp.asarray([0.6, -0.25]), cost=cost,
+                     discount=jnp.float32(0.15), domain_radius=jnp.float32(4.5), u_max=jnp.float32(1.7),
+                     kind="obstacle")
+
+
+@pytest.mark.parametrize("model_type", ["gp", "mlp", "ppo"])
+def test_primitive_round_trip_is_exact(tmp_path, model_type):
+    """save_primitive then load_primitive gives back the in-memory Primitive that was saved: the
+    same model class and static settings, bit-equal arrays, the same V, u* and grad V at points
+    (eager and jitted), and the same shape, velocity, cost, discount, domain, u_max and kind."""
+    from hjb_jax.primitive.core import save_primitive
+
+    prim = _in_memory_primitive(model_type)
+    save_primitive(tmp_path, prim, config={"note": model_type})
+    back = load_primitive(tmp_path)
+    assert type(back.model) is type(prim.model) and type(back.shape) is type(prim.shape)
+    dyn, static = eqx.partition(prim.model, eqx.is_array)
+    dyn2, static2 = eqx.partition(back.model, eqx.is_array)
+    assert jax.tree.structure(dyn) == jax.tree.structure(dyn2) and static == static2
+    leaves = jax.tree.leaves(dyn)
+    assert len(leaves) >= 4
+    for a, b in zip(leaves, jax.tree.leaves(dyn2)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    x = jax.random.uniform(jax.random.PRNGKey(3), (64, 2), minval=-5.0, maxval=5.0)
+    for f in ("value", "policy", "grad_value"):
+        want = np.asarray(getattr(prim, f)(x))
+        assert np.ptp(want) > 1e-3, f  # the check sees a non-constant function
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)(x)), want, err_msg=f)
+        np.testing.assert_allclose(eqx.filter_jit(lambda p, y, f=f: getattr(p, f)(y))(back, x), want,
+                                   rtol=1e-5, atol=1e-5, err_msg=f)  # jitted vs eager: float32 rounding
+    assert geometry.shape_to_dict(back.shape) == geometry.shape_to_dict(prim.shape)
+    np.testing.assert_array_equal(np.asarray(back.shape.sdf(x)), np.asarray(prim.shape.sdf(x)))
+    for f in ("velocity", "discount", "domain_radius", "u_max"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(prim, f)), err_msg=f)
+        assert np.asarray(getattr(back, f)).dtype == np.float32, f
+    for f in ("q", "R", "u_c"):
+        np.testing.assert_array_equal(np.asarray(getattr(back.cost, f)), np.asarray(getattr(prim.cost, f)))
+    assert back.kind == "obstacle" and back.motion == prim.motion
+
+
+def test_trained_primitive_reloads_to_its_measured_errors(static_run):
+    """The trained GP, reloaded, gives the errors measured on the in-memory model before it was
+    saved (metrics.json) when evaluated again on the same grid against the same reference."""
+    cfg, out, m = static_run
     prim = load_primitive(out)
-    x = jnp.array([[3.0, 0.5], [-4.0, -1.0], [0.0, 2.5]])
-    v1 = jax.jit(lambda y: prim.value(y))(x)
-    u1 = eqx.filter_jit(lambda p, y: p.policy(y))(prim, x)
-    assert v1.shape == (3,) and u1.shape == (3, 2)
-    prim2 = load_primitive(out)
-    np.testing.assert_allclose(prim2.value(x), v1, rtol=2e-3, atol=2e-3)  # jit vs eager, float32
-    assert float(prim.discount) == pytest.approx(0.1)
-    assert prim.motion == {"velocity": [0.0, 0.0]}
+    assert float(prim.discount) == pytest.approx(0.1) and prim.motion == {"velocity": [0.0, 0.0]}
+    fn, name = ref.reference(prim.shape, np.zeros(2), float(prim.cost.q), float(prim.discount))
+    assert name == m["reference"]
+    grid = ref.evaluation_grid(prim.shape, cfg.env.eval_radius, spacing=0.1)
+    assert grid.shape[0] == m["eval_points"]
+    V, u = eqx.filter_jit(lambda p, y: (p.value(y), p.policy(y)))(prim, grid)
+    got = ref.metrics(V, u, *fn(grid))
+    for k in ("value_rel_rmse", "policy_cosine", "policy_rel_error"):
+        assert float(got[k]) == pytest.approx(m[k], rel=1e-4, abs=1e-6), k
 
 
 def test_corrupted_or_wrong_version_primitive_is_refused(static_run, tmp_path):
