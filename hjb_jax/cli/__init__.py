@@ -5,7 +5,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")  # shipped inside the package
+# Hydra configs ship inside the package, one folder per CLI, so that each --help lists only
+# its own groups: conf/train (config.yaml: element, model, trainer, cost) for hjb-train and
+# conf/compose (compose.yaml: scenario) for hjb-compose.
+CONF_ROOT = Path(__file__).resolve().parents[1] / "conf"
+TRAIN_CONF_DIR = str(CONF_ROOT / "train")
+COMPOSE_CONF_DIR = str(CONF_ROOT / "compose")
+CONF_DIR = TRAIN_CONF_DIR  # the old name, hjb-train's folder (compose("config") with initialize_config_dir)
 
 
 def quiet_logs() -> None:

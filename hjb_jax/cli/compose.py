@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
+from hjb_jax.cli import COMPOSE_CONF_DIR, run_cli, run_hydra
 from hjb_jax.scenarios.street import StreetCrossing
 
 SNAPSHOT_STEPS = (0, 50, 100, 150, 200)
@@ -306,7 +306,7 @@ def main():
 
     _register()
 
-    @hydra.main(config_path=CONF_DIR, config_name="compose", version_base=None)
+    @hydra.main(config_path=COMPOSE_CONF_DIR, config_name="compose", version_base=None)
     def _main(cfg):
         import logging
 

@@ -8,12 +8,13 @@ epochs: 1000
 n_envs: 256
 n_steps: 16
 chunk: 100
-lr: 3e-3
-lr_end: 1e-4
-w_residual: 0.0
-w_actor_residual: 1.0
-w_contact: 10.0
-w_subsolution: 10.0
-w_positivity: 10.0
-push_start: 1.0
-push_end: 0.01
+first_order:
+  lr: 3e-3
+  lr_end: 1e-4
+  w_residual: 0.0
+  w_actor_residual: 1.0
+  w_contact: 10.0
+  w_subsolution: 10.0
+  w_positivity: 10.0
+  push_start: 1.0
+  push_end: 0.01

@@ -5,6 +5,7 @@ epochs: 20000
 n_envs: 16
 n_steps: 100
 chunk: 500
-lr: 1e-3
-lr_end: 1e-3
-w_contact: 10.0
+first_order:
+  lr: 1e-3
+  lr_end: 1e-3
+  w_contact: 10.0

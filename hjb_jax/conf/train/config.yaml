@@ -2,10 +2,9 @@
 defaults:
   - train_schema
   - element: rectangle
-  - trainer: default
-  - model: gp
+  - trainer: default   # trainer=ppo / sb3_ppo also set model.type=ppo (trainer/ppo.yaml)
+  - model: gp          # after trainer: model=mlp / ppo pick their default trainer
   - cost: default
-  - optional trainer_model: ${trainer}  # trainer=ppo / sb3_ppo imply model.type=ppo
   - override hydra/launcher: joblib   # --multirun jobs run in parallel on the local cores
   - _self_
 
@@ -23,9 +22,8 @@ hydra:
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}-${element.kind}-${model.type}
-  # joblib: n_jobs=-1 uses every core. On a cluster, install hydra-submitit-launcher and pass
-  # hydra/launcher=submitit_slurm (or submitit_local, or ray with hydra-ray-launcher).
-  launcher:
-    n_jobs: -1
+  # The joblib launcher's default n_jobs=-1 uses every core (hydra.launcher.n_jobs=N to cap it).
+  # Not set here: another launcher would refuse the key. On a cluster: pip install
+  # 'hjb_jax[cluster]' and pass hydra/launcher=submitit_slurm hydra.launcher.partition=...
   job:
     chdir: false

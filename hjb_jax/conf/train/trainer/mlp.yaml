@@ -10,7 +10,5 @@ rule: distill
 epochs: 1
 n_envs: 800
 n_steps: 50
-fit_steps: 2000
-fit_batch: 4096
-lr: 3e-3
-w_grad: 1.0
+# trainer.distill.{fit_steps, fit_batch, lr, w_grad} and trainer.subsolution.* keep their
+# defaults (hjb_jax.learn.rules.DistillSettings / SubsolutionSettings).

@@ -1,0 +1,32 @@
+# @package _global_
+# Stable-Baselines3 PPO (the paper's baseline) through the gymnasium face
+# (hjb_jax.baselines.sb3; needs pip install '.[sb3]'). Use: hjb-train trainer=sb3_ppo (sets model.type=ppo).
+# SB3's defaults (n_steps 2048 in total per rollout, batch 64, 10 epochs, lr 3e-4, tanh MLPs
+# 64x64); unroll_length is SB3's n_steps per env, batch = num_envs * unroll_length / num_minibatches.
+# Global package: the trainer's keys sit under trainer:, and the rule implies the PPO model
+# (model/gp.yaml leaves model.type alone, so this wins over model=gp).
+trainer:
+  name: sb3_ppo
+  rule: sb3_ppo
+  ppo:
+    num_timesteps: 200000
+    num_envs: 8
+    batch_size: 64
+    num_minibatches: 32
+    unroll_length: 256
+    num_updates_per_batch: 10
+    learning_rate: 3e-4
+    entropy_cost: 0.0
+    discounting: null
+    gae_lambda: 0.95
+    clipping_epsilon: 0.2
+    reward_scaling: 1.0
+    normalize_observations: false
+    policy_hidden: [64, 64]
+    value_hidden: [64, 64]
+    activation: tanh
+    num_evals: 10
+    exit_penalty: null
+    action_bound: null
+model:
+  type: ppo
