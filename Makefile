@@ -4,7 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow demo lint bench bench-quick bench-batch reproduce fuzz compare compare-quick clean
+.PHONY: install test test-slow wheel-test test-launcher demo lint bench bench-readme bench-quick bench-batch reproduce \
+	fuzz compare compare-quick clean
 
 install: $(STAMP)
 
@@ -20,14 +21,28 @@ test: install
 test-slow: install
 	$(BIN)/python -m pytest -m slow
 
+# The wheel outside the checkout: python -m build, a fresh venv, the three CLIs from an empty
+# directory (also part of make test; about 40 s)
+wheel-test: install
+	$(BIN)/python -m pytest tests/test_packaging.py
+
+# hjb-train --multirun through hydra-submitit-launcher (submitit_local), the cluster extra
+test-launcher: install
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster]'
+	$(BIN)/python -m pytest -m slow tests/test_launcher.py
+
 demo: install
 	$(BIN)/python experiments/demo.py
 
 lint: install
 	$(BIN)/ruff check hjb_jax tests experiments
 
+# writes experiments/out/bench.md and bench.json only; make bench-readme copies the table into README.md
 bench: install
-	$(BIN)/python experiments/bench.py --readme
+	$(BIN)/python experiments/bench.py
+
+bench-readme: install
+	$(BIN)/python experiments/bench.py --update-readme
 
 bench-quick: install
 	$(BIN)/python experiments/bench.py --quick

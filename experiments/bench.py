@@ -1,6 +1,7 @@
 """``make bench``: every benchmark in one invocation; one markdown table, printed last.
 
-    python experiments/bench.py [--quick] [--readme] [--skip NAME ...]
+    python experiments/bench.py [--quick] [--skip NAME ...]    (make bench, make bench-quick)
+    python experiments/bench.py --update-readme                 (make bench-readme)
 
 Runs, each in its own process (so one's compile cache or threads never help
 another) and each measuring its candidate against its baseline in that same
@@ -15,9 +16,10 @@ process (ratios are the comparable figures on a shared machine):
   street-crossing episodes/s over 100 vmapped seeds;
 - ``bench_scaling.py``: GP training step and prediction against base points.
 
-Writes ``experiments/out/bench.json`` and ``experiments/out/bench.md``; with
-``--readme`` the README's benchmark section (between the ``bench:start`` /
-``bench:end`` markers) is replaced by that table.
+Writes ``experiments/out/bench.json`` and ``experiments/out/bench.md`` and nothing else.
+``--update-readme`` runs no benchmark: it replaces the README's benchmark section (between
+the ``bench:start`` / ``bench:end`` markers) by ``experiments/out/bench.md``, and refuses a
+table from ``--quick``.
 """
 
 from __future__ import annotations
@@ -144,12 +146,41 @@ def table(m: dict, seconds: dict) -> str:
     return head + "\n\n" + "\n".join(L)
 
 
+README_START, README_END = "<!-- bench:start -->", "<!-- bench:end -->"
+
+
+def update_readme(readme: Path = ROOT / "README.md", out: Path = OUT) -> int:
+    """Replace the README's bench:start/bench:end section by ``out/bench.md`` (from ``make bench``)."""
+    md_file, meta_file = out / "bench.md", out / "bench.json"
+    if not md_file.is_file():
+        print(f"[bench] {md_file} not found: run make bench first", file=sys.stderr)
+        return 1
+    meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+    if meta.get("quick") or meta.get("rc"):
+        why = "is from --quick (smoke-test sizes)" if meta.get("quick") else "is from a run with a failed benchmark"
+        print(f"[bench] {md_file} {why}; not copied: run make bench", file=sys.stderr)
+        return 1
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        print(f"[bench] {readme.name} has no {README_START} / {README_END} markers; not updated",
+              file=sys.stderr)
+        return 1
+    md = md_file.read_text().strip()
+    head, tail = text[: text.index(README_START) + len(README_START)], text[text.index(README_END):]
+    readme.write_text(head + "\n" + md + "\n" + tail)
+    print(f"[bench] {readme.name} benchmark section updated from {md_file}", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes: checks the scripts run")
-    ap.add_argument("--readme", action="store_true", help="write the table into README.md")
+    ap.add_argument("--update-readme", action="store_true",
+                    help="run nothing; copy experiments/out/bench.md into README.md's benchmark section")
     ap.add_argument("--skip", nargs="*", default=[])
     a = ap.parse_args(argv)
+    if a.update_readme:
+        return update_readme()
     OUT.mkdir(parents=True, exist_ok=True)
     m = machine()
     print(f"machine: {m}", flush=True)
@@ -168,20 +199,10 @@ def main(argv=None) -> int:
             rc |= r
     md = table(m, seconds)
     (OUT / "bench.md").write_text(md + "\n")
-    (OUT / "bench.json").write_text(json.dumps({"machine": m, "seconds": seconds,
+    (OUT / "bench.json").write_text(json.dumps({"machine": m, "seconds": seconds, "quick": a.quick, "rc": rc,
                                                 **{k: _load(k) for k in scripts(False)}}, indent=2, default=str))
-    if a.readme:
-        readme = ROOT / "README.md"
-        text = readme.read_text()
-        s, e = "<!-- bench:start -->", "<!-- bench:end -->"
-        if s in text and e in text:
-            text = text[: text.index(s) + len(s)] + "\n" + md + "\n" + text[text.index(e):]
-            readme.write_text(text)
-            print("[bench] README.md benchmark table updated", flush=True)
-        else:
-            print("[bench] README.md has no bench:start/bench:end markers; not updated", flush=True)
-            rc |= 1
     print("\n" + md)
+    print(f"\n[bench] wrote {OUT / 'bench.md'} (make bench-readme copies it into README.md)", flush=True)
     return rc
 
 
