@@ -5,7 +5,8 @@
 Both sides run the full pipeline (train, evaluate against the exact reference,
 save the primitive; figures off) on the same B configs, in this one process:
 the sequential side calls ``hjb_jax.runs.pipeline.run`` B times (as a Python loop
-over configs would; each call compiles its own program), the batched side calls
+over configs would; the first call compiles the training program, the others reuse
+it), the batched side calls
 ``hjb_jax.runs.pipeline.run_batch`` once. Elements: 4x2-family rectangles whose width
 (``--vary width``: 2.0 .. 5.5) or +x speed (``--vary speed``: 0 .. 0.7) varies,
 discount 0 for speeds and 0.1 for widths, the default trainer of the model.
@@ -28,13 +29,14 @@ import numpy as np
 
 def configs(model: str, B: int, vary: str, budget: float):
     from hjb_jax import config as C
+    from hjb_jax.cli.train import train_config
 
     out = []
     for b in range(B):
         cfg = C.TrainConfig()
         if model == "mlp":
             cfg.model.type = "mlp"
-            cfg.trainer = C.TrainerConfig(**{**C.to_dict(C.TrainerConfig()), **_mlp_trainer()})
+            cfg.trainer = train_config(["model=mlp"])[0].trainer
         if vary == "width":
             cfg.element.width = float(np.linspace(2.0, 5.5, B)[b])
             cfg.discount = 0.1
@@ -50,13 +52,6 @@ def configs(model: str, B: int, vary: str, budget: float):
         cfg.progress = cfg.figures = False
         out.append(cfg)
     return out
-
-
-def _mlp_trainer() -> dict:
-    from omegaconf import OmegaConf
-
-    path = Path(__file__).resolve().parents[1] / "conf" / "trainer" / "mlp.yaml"
-    return OmegaConf.to_container(OmegaConf.load(path))
 
 
 def main(argv=None) -> int:

@@ -84,11 +84,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     a = ap.parse_args(argv)
 
-    from hjb_jax.compose import composer as Cm
-    from hjb_jax.qcqp import exact as qcqp
     from hjb_jax import scenarios as S
+    from hjb_jax.compose import composer as Cm
     from hjb_jax.compose.oracle import make_oracle
     from hjb_jax.primitive.core import load_primitive
+    from hjb_jax.qcqp import exact as qcqp
 
     cfg = S.StreetCrossing(cars_per_lane=a.cars_per_lane)
     scene = S.street_scene(cfg)

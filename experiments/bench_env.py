@@ -30,9 +30,9 @@ def jax_rate(n_envs: int, steps: int, repeats: int = 5) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from hjb_jax.element import env as envlib
-    from hjb_jax.baselines.task import default_exit_penalty, env_step
     from hjb_jax.baselines.gym_env import make_params
+    from hjb_jax.baselines.task import default_exit_penalty, env_step
+    from hjb_jax.element import env as envlib
 
     params = make_params()
     pen = jnp.float32(default_exit_penalty(params, 0.1))

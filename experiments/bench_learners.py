@@ -42,23 +42,15 @@ class _Stop(Exception):
 
 
 def _cfg(learner: str, seed: int):
-    from omegaconf import OmegaConf
-
     from hjb_jax import config as C
+    from hjb_jax.cli.train import train_config
 
-    cfg = C.TrainConfig()
-    cfg.seed, cfg.discount, cfg.progress, cfg.figures = seed, 0.1, False, False
-    root = Path(__file__).resolve().parents[1] / "conf" / "trainer"
-    name = {"gp": "default", "paper": "paper", "mlp": "mlp", "ppo": "ppo", "sb3": "sb3_ppo"}[learner]
-    t = OmegaConf.to_container(OmegaConf.load(root / f"{name}.yaml"))
-    cfg.trainer = C.from_dict(C.TrainerConfig, t, "trainer.")
-    if learner == "mlp":
-        cfg.model.type = "mlp"
+    over = {"gp": [], "paper": ["trainer=paper"], "mlp": ["model=mlp"], "ppo": ["trainer=ppo"],
+            "sb3": ["trainer=sb3_ppo"]}[learner]
+    cfg, _ = train_config(over + [f"seed={seed}", "discount=0.1", "progress=false", "figures=false"])
     if learner == "ppo":
-        cfg.model.type = "ppo"
         cfg.trainer.ppo.num_evals = 25  # the resolution of its trace
     if learner == "sb3":  # SB3 steps one jitted env call at a time (~2k steps/s): a shorter budget
-        cfg.model.type = "ppo"
         cfg.trainer.ppo.num_timesteps, cfg.trainer.ppo.num_evals = 40_000, 4
     return C.validate(cfg)
 
@@ -93,8 +85,8 @@ def run_hjb(learner: str, seed: int, cap: float, n_envs: int | None = None) -> d
     import jax.numpy as jnp
 
     from hjb_jax import config as C
-    from hjb_jax.learn.train import train
     from hjb_jax.learn.rules import Task
+    from hjb_jax.learn.train import train
 
     cfg = _cfg(learner, seed)
     if n_envs is not None:
@@ -138,7 +130,7 @@ def run_ppo(learner: str, seed: int, cap: float) -> dict:
     from hjb_jax.baselines import train_baseline
 
     cfg = _cfg(learner, seed)
-    _, hist = train_baseline(cfg, C.build_shape(cfg.element), progress=False)
+    _, hist = train_baseline(cfg, C.build(cfg), progress=False)
     trace = [{"seconds": float(w), "env_steps": int(st), "rmse": float(r), "cos": float(c)}
              for w, st, r, c in zip(hist["walltime"], hist["step"], hist["value_rel_rmse"], hist["policy_cosine"])]
     return {"trace": trace, "compile_seconds": float("nan")}

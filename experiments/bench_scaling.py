@@ -49,8 +49,8 @@ def main(argv=None) -> int:
 
     from hjb_jax import config as C
     from hjb_jax.element import env as envlib
-    from hjb_jax.models.gp import GPModel, disc_base_points
     from hjb_jax.learn.rules import Task
+    from hjb_jax.models.gp import GPModel, disc_base_points
 
     cfg = C.TrainConfig()
     env = C.build_env(cfg)

@@ -68,18 +68,10 @@ ONLY = {"ppo-u3": ("moving",)}  # methods run on some cases only
 
 
 def compose_cfg(overrides: list[str]):
-    """A ``TrainConfig`` composed from ``conf/`` like ``hjb-train OVERRIDES``, plus the resolved dict."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
+    """A ``TrainConfig`` composed from the shipped configs like ``hjb-train OVERRIDES``, plus the resolved dict."""
+    from hjb_jax.cli.train import train_config
 
-    from hjb_jax import config as C
-    from hjb_jax.cli import CONF_DIR
-    from hjb_jax.cli.train import _register
-
-    _register()
-    with initialize_config_dir(CONF_DIR, version_base=None):
-        d = OmegaConf.to_container(compose("config", overrides=overrides), resolve=True)
-    return C.from_dict(C.TrainConfig, d), d
+    return train_config(overrides)
 
 
 def train(overrides: list[str], out: Path) -> dict:

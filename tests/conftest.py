@@ -29,11 +29,7 @@ def small_cfg():
         cfg.progress = False
         cfg.figures = False
         for k, v in over.items():
-            obj = cfg
-            *path, last = k.split(".")
-            for p in path:
-                obj = getattr(obj, p)
-            setattr(obj, last, v)
+            C.set_path(cfg, k, v)
         return cfg
 
     return make

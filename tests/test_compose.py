@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hjb_jax import scenarios as S
 from hjb_jax.compose import composer as Cm
 from hjb_jax.compose.oracle import make_oracle
 from hjb_jax.element.cost import Cost
@@ -27,7 +28,6 @@ from hjb_jax.element.geometry import Circle, Rectangle
 from hjb_jax.models.base import ValueModel
 from hjb_jax.primitive.exact import exact_primitive
 from hjb_jax.reference import exact as ref
-from hjb_jax import scenarios as S
 
 CAR_V = (0.8, 0.0)
 step = jax.jit(Cm.compose_step)

@@ -1,6 +1,7 @@
 """Shapes against brute-force NumPy, validation messages, pytree behaviour."""
 
 import json
+import re
 
 import equinox as eqx
 import jax
@@ -233,7 +234,12 @@ def test_bounding_radius_boundary_points_outline():
     ],
 )
 def test_make_shape_validation(kwargs, match):
+    """Each message names the field as prefix + field: the caller's prefix, none by default."""
     with pytest.raises(ValueError, match=match):
+        make_shape(**kwargs, prefix="element.")
+    with pytest.raises(ValueError, match="^" + match.replace(r"element\.", re.escape("scene.obstacles[2]."))):
+        make_shape(**kwargs, prefix="scene.obstacles[2].")
+    with pytest.raises(ValueError, match="^" + match.replace(r"element\.", "")):
         make_shape(**kwargs)
 
 
@@ -287,7 +293,9 @@ def test_shape_dict_round_trip():
         assert type(back) is type(shape)
         x = jnp.asarray(np.random.default_rng(5).uniform(-3, 3, (40, 2)), jnp.float32)
         np.testing.assert_allclose(back.sdf(x), shape.sdf(x), atol=1e-6)
-    with pytest.raises(ValueError, match="element.kind is required"):
+    with pytest.raises(ValueError, match="^kind is required"):
         shape_from_dict({"radius": 1.0})
+    with pytest.raises(ValueError, match=r"^primitive\.json shape\.radius must be > 0"):
+        shape_from_dict({"kind": "circle", "radius": -1.0}, prefix="primitive.json shape.")
     with pytest.raises(ValueError, match="unknown field"):
         shape_from_dict({"kind": "circle", "radius": 1.0, "colour": "red"})

@@ -255,7 +255,7 @@ def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):
         (["cost.q=nan"], "cost.q"),
     ]
     for over, needle in cases:
-        r = subprocess.run([sys.executable, "-m", "hjb_jax.learn.train", f"out_dir={tmp_path}/x", *over],
+        r = subprocess.run([sys.executable, "-m", "hjb_jax.cli.train", f"out_dir={tmp_path}/x", *over],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode != 0, over
         assert needle in r.stderr, (over, r.stderr[-2000:])

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 
 from hjb_jax import config as C
-from hjb_jax.reference import exact as ref
-from hjb_jax.learn.train import train
 from hjb_jax.learn.rules import Task
+from hjb_jax.learn.train import train
+from hjb_jax.reference import exact as ref
 
 V_RTOL, U_RTOL = 1e-4, 5e-4
 

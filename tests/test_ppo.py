@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from hjb_jax import config as C
+from hjb_jax.baselines.task import default_exit_penalty
 from hjb_jax.element import env as envlib
 from hjb_jax.element import geometry
-from hjb_jax.baselines.task import default_exit_penalty
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.dynamics import ElementDynamics, clip_norm
 
@@ -235,8 +235,8 @@ def test_sb3_check_env_and_export():
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_checker import check_env
 
-    from hjb_jax.baselines.sb3 import export_sb3
     from hjb_jax.baselines.gym_env import ElementGymEnv
+    from hjb_jax.baselines.sb3 import export_sb3
 
     env = ElementGymEnv(velocity=[0.8, 0.0])
     check_env(env)

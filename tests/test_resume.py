@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from hjb_jax import config as C
-from hjb_jax.runs.checkpoint import CheckpointError, latest_meta, load_train_state, save_train_state
-from hjb_jax.primitive.core import load_primitive
 from hjb_jax.learn.train import TrainingDiverged, TrainState
+from hjb_jax.primitive.core import load_primitive
+from hjb_jax.runs.checkpoint import CheckpointError, latest_meta, load_train_state, save_train_state
 
 ROOT = Path(__file__).resolve().parents[1]
 # A small multi-epoch MLP run (Adam): 200 epochs, a checkpoint every 10.

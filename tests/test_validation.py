@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_jax.compose import composer as Cm
 from hjb_jax import config as C
-from hjb_jax.qcqp import exact as qcqp
+from hjb_jax.compose import composer as Cm
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.geometry import make_shape
 from hjb_jax.models.gp import GPModel, disc_base_points
 from hjb_jax.primitive.core import Primitive, PrimitiveLoadError, load_primitive, save_primitive
+from hjb_jax.qcqp import exact as qcqp
 
 NAN, INF = float("nan"), float("inf")
 
@@ -32,11 +32,7 @@ NAN, INF = float("nan"), float("inf")
 def cfg_with(**over) -> C.TrainConfig:
     cfg = C.TrainConfig()
     for k, v in over.items():
-        obj = cfg
-        *path, last = k.split("__")
-        for p in path:
-            obj = getattr(obj, p)
-        setattr(obj, last, v)
+        C.set_path(cfg, k, v, sep="__")
     return cfg
 
 
@@ -293,6 +289,16 @@ def test_cli_refused_config_keeps_an_existing_run(tmp_path, finished):
         load_primitive(d)
 
 
+def test_set_path_sets_nested_keys_and_names_unknown_ones():
+    cfg = C.TrainConfig()
+    C.set_path(cfg, "trainer.subsolution.ridge", 0.5)
+    assert cfg.trainer.subsolution.ridge == 0.5
+    with pytest.raises(C.ConfigError, match="unknown config key 'trainer.subsolution.rige'"):
+        C.set_path(cfg, "trainer.subsolution.rige", 1.0)
+    with pytest.raises(C.ConfigError, match="unknown config key 'trainr'"):
+        C.set_path(cfg, "trainr.ridge", 1.0)
+
+
 def test_config_diff_names_keys_and_values():
     a = C.to_dict(C.TrainConfig())
     b = C.to_dict(C.TrainConfig())
@@ -300,7 +306,8 @@ def test_config_diff_names_keys_and_values():
     b["element"]["width"] = 3.0
     b["out_dir"] = "elsewhere"
     assert C.diff(a, a) == []
-    assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.first_order.lr", a["trainer"]["first_order"]["lr"], 0.5)]
+    lr = a["trainer"]["first_order"]["lr"]
+    assert C.diff(a, b, ignore={"out_dir"}) == [("element.width", 4.0, 3.0), ("trainer.first_order.lr", lr, 0.5)]
     assert ("out_dir", a["out_dir"], "elsewhere") in C.diff(a, b)
 
 

@@ -24,7 +24,7 @@ def train_baseline(cfg, built, progress: bool = True):
     if cfg.trainer.rule == "ppo":
         from hjb_jax.baselines.ppo import train_ppo
 
-        return train_ppo(cfg, env_params, refgrid, progress=progress)
+        return train_ppo(cfg.trainer.ppo, env_params, cfg.discount, cfg.seed, refgrid, progress=progress)
     from hjb_jax.baselines.sb3 import train_sb3
 
-    return train_sb3(cfg, env_params, refgrid, progress=progress)
+    return train_sb3(cfg.trainer.ppo, env_params, cfg.discount, cfg.seed, refgrid, progress=progress)

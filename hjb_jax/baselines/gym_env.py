@@ -62,13 +62,18 @@ class ElementGymEnv(gym.Env):
     Args:
         discount: lambda; only caps the default exit penalty at ``q / lambda``.
         exit_penalty: reward ``-exit_penalty`` on leaving the disc (``None``: default).
-        **kwargs: see :func:`make_params`.
+        params: the element task itself (``EnvParams``; in-process callers such as SB3 PPO),
+            or else
+        **kwargs: the task as numbers, see :func:`make_params` (``gymnasium.make``).
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, discount: float = 0.0, exit_penalty: float | None = None, render_mode=None, **kwargs):
-        self.params = make_params(**kwargs)
+    def __init__(self, discount: float = 0.0, exit_penalty: float | None = None, render_mode=None,
+                 params: envlib.EnvParams | None = None, **kwargs):
+        if params is not None and kwargs:
+            raise TypeError(f"ElementGymEnv: pass params or the task's numbers, not both (got {sorted(kwargs)})")
+        self.params = make_params(**kwargs) if params is None else params
         self.exit_penalty = float(default_exit_penalty(self.params, discount) if exit_penalty is None
                                   else exit_penalty)
         self.render_mode = render_mode
@@ -96,9 +101,3 @@ class ElementGymEnv(gym.Env):
         truncated = (not (contact or left)) and self._t >= self.params.max_steps
         info = {"cost": float(cost), "contact": contact, "left": left}
         return np.asarray(x_next, np.float32), float(reward), contact or left, truncated, info
-
-
-def register() -> None:
-    """Register ``hjb_jax/Element-v0`` with gymnasium (idempotent)."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="hjb_jax.baselines.gym_env:ElementGymEnv")

@@ -28,13 +28,12 @@ from hjb_jax.element import env as envlib
 from hjb_jax.models.ppo import PPOModel
 
 
-def discounting(cfg: C.TrainConfig) -> float:
-    """brax's ``discounting``: ``exp(-lambda dt)``, 0.99 when lambda = 0, or the configured value."""
-    p = cfg.trainer.ppo
+def discounting(p: C.PPOConfig, discount: float, dt: float) -> float:
+    """brax's ``discounting``: ``exp(-lambda dt)``, 0.99 when lambda = 0, or ``p.discounting`` when set."""
     if p.discounting is not None:
         return float(p.discounting)
-    lam = float(cfg.discount)
-    return math.exp(-lam * cfg.env.dt) if lam > 0 else 0.99
+    lam = float(discount)
+    return math.exp(-lam * dt) if lam > 0 else 0.99
 
 
 def _layers(variables) -> tuple[list, list]:
@@ -68,12 +67,15 @@ def checkpoint_metrics(model, refgrid) -> dict[str, float]:
     return {k: float(m[k]) for k in ("policy_cosine", "policy_rel_error", "value_rel_rmse")}
 
 
-def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, progress: bool = True):
+def train_ppo(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, seed: int, refgrid=None,
+              progress: bool = True):
     """Train brax PPO on the element task; returns ``(PPOModel, history)``.
 
     Args:
-        cfg: the run configuration (``cfg.trainer.ppo`` holds brax's arguments).
-        env_params: the element task with ``u_bound = u_max``.
+        p: ``trainer.ppo``: brax's arguments.
+        env_params: the element task with ``u_bound = u_max`` (or ``trainer.ppo.action_bound``).
+        discount: lambda (the reward's discounting, see :func:`discounting`).
+        seed: brax's seed.
         progress: print one line per brax evaluation point.
         refgrid: ``(grid, V_ref, u_ref)`` for the checkpoint metrics, or ``None`` (no
             reference: ``hjb_jax.reference.choice.Reference.on_grid``).
@@ -89,9 +91,8 @@ def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, pr
     from hjb_jax.baselines.brax_env import ElementBraxEnv
     from hjb_jax.models.ppo import ACTIVATIONS
 
-    C.validate_ppo(cfg.trainer.ppo)
-    p = cfg.trainer.ppo
-    env = ElementBraxEnv(env_params, p.exit_penalty, float(cfg.discount))
+    C.validate_ppo(p)
+    env = ElementBraxEnv(env_params, p.exit_penalty, float(discount))
     factory = functools.partial(ppo_networks.make_ppo_networks,
                                 policy_hidden_layer_sizes=tuple(p.policy_hidden),
                                 value_hidden_layer_sizes=tuple(p.value_hidden),
@@ -123,12 +124,13 @@ def train_ppo(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, pr
 
     t0[0] = time.perf_counter()
     make_policy, params, _ = ppo.train(
-        environment=env, num_timesteps=p.num_timesteps, episode_length=cfg.env.max_steps,
+        environment=env, num_timesteps=p.num_timesteps, episode_length=int(env_params.max_steps),
         num_envs=p.num_envs, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
         unroll_length=p.unroll_length, num_updates_per_batch=p.num_updates_per_batch,
-        learning_rate=p.learning_rate, entropy_cost=p.entropy_cost, discounting=discounting(cfg),
+        learning_rate=p.learning_rate, entropy_cost=p.entropy_cost,
+        discounting=discounting(p, discount, float(env_params.dt)),
         gae_lambda=p.gae_lambda, clipping_epsilon=p.clipping_epsilon, reward_scaling=p.reward_scaling,
-        normalize_observations=p.normalize_observations, network_factory=factory, seed=cfg.seed,
+        normalize_observations=p.normalize_observations, network_factory=factory, seed=seed,
         num_evals=p.num_evals, num_eval_envs=128, deterministic_eval=True,
         progress_fn=on_progress, policy_params_fn=on_params)
     jax.block_until_ready(params)

@@ -42,19 +42,10 @@ def export_sb3(model, u_max: float, activation: str) -> PPOModel:
     return PPOModel(np.zeros(2), np.ones(2), w(vf), b(vf), w(pi), b(pi), u_max, 1.0, activation, "clip")
 
 
-def gym_kwargs(cfg: C.TrainConfig, env_params: envlib.EnvParams) -> dict:
-    """Keyword arguments of ``hjb_jax/Element-v0`` for the task of ``cfg`` (action bound ``env_params.u_bound``)."""
-    e, ev = cfg.element, cfg.env
-    return {"kind": e.kind, "width": e.width, "height": e.height, "radius": e.radius,
-            "vertices": e.vertices, "velocity": list(e.velocity), "q": cfg.cost.q, "r": cfg.cost.r,
-            "dt": ev.dt, "max_steps": ev.max_steps, "domain_radius": ev.domain_radius,
-            "u_max": float(env_params.u_bound),
-            "near_fraction": ev.near_fraction, "near_band": ev.near_band, "discount": cfg.discount,
-            "exit_penalty": cfg.trainer.ppo.exit_penalty}
-
-
-def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, progress: bool = True):
-    """Train SB3 PPO; returns ``(PPOModel, history)`` like ``hjb_jax.baselines.ppo.train_ppo``."""
+def train_sb3(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, seed: int, refgrid=None,
+              progress: bool = True):
+    """Train SB3 PPO on the gymnasium face of ``env_params``; returns ``(PPOModel, history)`` with the
+    arguments and history of ``hjb_jax.baselines.ppo.train_ppo``."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -63,19 +54,19 @@ def train_sb3(cfg: C.TrainConfig, env_params: envlib.EnvParams, refgrid=None, pr
     from hjb_jax.baselines.gym_env import ElementGymEnv
     from hjb_jax.baselines.ppo import checkpoint_metrics, discounting
 
-    p = C.validate_ppo(cfg.trainer.ppo, sb3=True)
-    if cfg.element.kind == "random_polygon":
-        raise C.ConfigError("trainer.rule = sb3_ppo supports element.kind rectangle, circle or polygon")
-    torch.manual_seed(cfg.seed)
-    venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=gym_kwargs(cfg, env_params))
+    C.validate_ppo(p, sb3=True)
+    torch.manual_seed(seed)
+    venv = make_vec_env(ElementGymEnv, n_envs=p.num_envs, seed=seed,
+                        env_kwargs={"params": env_params, "discount": float(discount), "exit_penalty": p.exit_penalty})
     n_batch = p.num_envs * p.unroll_length
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[p.activation]
     agent = PPO("MlpPolicy", venv, n_steps=p.unroll_length, batch_size=max(1, n_batch // p.num_minibatches),
                 n_epochs=p.num_updates_per_batch, learning_rate=p.learning_rate, ent_coef=p.entropy_cost,
-                gamma=discounting(cfg), gae_lambda=p.gae_lambda, clip_range=p.clipping_epsilon,
+                gamma=discounting(p, discount, float(env_params.dt)), gae_lambda=p.gae_lambda,
+                clip_range=p.clipping_epsilon,
                 policy_kwargs={"net_arch": {"pi": list(p.policy_hidden), "vf": list(p.value_hidden)},
                                "activation_fn": act},
-                seed=cfg.seed, device="cpu", verbose=0)
+                seed=seed, device="cpu", verbose=0)
     u_max = float(env_params.u_bound)
     rows: list[dict] = []
     every = max(n_batch, p.num_timesteps // p.num_evals)

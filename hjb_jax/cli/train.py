@@ -1,4 +1,4 @@
-"""``hjb-train`` / ``python -m hjb_jax.learn.train``: train one element primitive (Hydra)."""
+"""``hjb-train`` / ``python -m hjb_jax.cli.train``: train one element primitive (Hydra)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,24 @@ def _register():
     from hjb_jax.config.schema import TrainConfig
 
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+def train_config(overrides: list[str]):
+    """``(TrainConfig, resolved dict)`` composed from the shipped configs as ``hjb-train OVERRIDES`` would.
+
+    For scripts and benchmarks that want a CLI-equivalent config in-process (no run directory,
+    no Hydra logging). Bad overrides raise Hydra's errors; ranges are checked by ``config.validate``.
+    """
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from hjb_jax import config as C
+    from hjb_jax.cli import TRAIN_CONF_DIR
+
+    _register()
+    with initialize_config_dir(TRAIN_CONF_DIR, version_base=None):
+        d = OmegaConf.to_container(compose("config", overrides=list(overrides)), resolve=True)
+    return C.from_dict(C.TrainConfig, d), d
 
 
 def _sweep_out_dir(cfg_dict) -> None:
@@ -47,7 +65,7 @@ def _drop_hydra_files(out_dir) -> None:
 
 
 def _task(cfg_dict):
-    from hjb_jax.config import schema as C
+    from hjb_jax import config as C
     from hjb_jax.runs.pipeline import run
 
     _sweep_out_dir(cfg_dict)

@@ -7,19 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hjb_jax.checks import check_pair
 from hjb_jax.primitive.core import Primitive
 
 __all__ = ["ElementSpec"]
-
-
-def _vec2(name: str, value) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair of numbers (got {value!r})") from None
-    if v.shape != (2,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be a finite pair [x, y] (got {value!r})")
-    return v
 
 
 @dataclass(frozen=True)
@@ -56,8 +47,8 @@ class ElementSpec:
             if not hasattr(self.primitive, f):
                 raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
                                  f"(missing {f!r}; got {type(self.primitive).__name__})")
-        pos = _vec2(f"element '{label}': position", self.position)
-        vel = _vec2(f"element '{label}': velocity", self.velocity)
+        pos = np.asarray(check_pair(f"element '{label}': position", self.position))
+        vel = np.asarray(check_pair(f"element '{label}': velocity", self.velocity))
         th = float(self.heading)
         if not math.isfinite(th):
             raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")

@@ -16,10 +16,11 @@ from hjb_jax.config.schema import (
                                    TrainerConfig,
                                    diff,
                                    from_dict,
+                                   set_path,
                                    to_dict,
 )
 from hjb_jax.config.validate import validate, validate_ppo
 
 __all__ = ["Built", "ConfigError", "CostConfig", "ElementConfig", "EnvConfig", "ModelConfig", "PPOConfig",
            "TrainConfig", "TrainerConfig", "build", "build_env", "build_model", "build_rule", "build_shape",
-           "diff", "from_dict", "to_dict", "validate", "validate_ppo"]
+           "diff", "from_dict", "set_path", "to_dict", "validate", "validate_ppo"]

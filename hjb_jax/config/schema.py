@@ -154,6 +154,26 @@ def from_dict(cls, d: dict[str, Any], prefix: str = ""):
     return cls(**kwargs)
 
 
+def set_path(cfg, key: str, value, sep: str = ".") -> None:
+    """Set the field at dotted ``key`` (``"trainer.subsolution.ridge"``) of a config in place.
+
+    An unknown key raises ``ConfigError`` naming it and the allowed fields there.
+    """
+    obj, *path, last = [cfg, *key.split(sep)]
+    done = []
+    for name in [*path, last]:
+        if not is_dataclass(obj):
+            raise ConfigError(f"unknown config key '{key}' ({'.'.join(done)} is a value, not a group)")
+        allowed = [f.name for f in fields(obj)]
+        if name not in allowed:
+            raise ConfigError(f"unknown config key '{'.'.join([*done, name])}' (allowed: {', '.join(allowed)})")
+        if name == last and len(done) == len(path):
+            setattr(obj, name, value)
+            return
+        done.append(name)
+        obj = getattr(obj, name)
+
+
 def to_dict(cfg) -> dict[str, Any]:
     return asdict(cfg)
 

@@ -45,7 +45,7 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
     Returns:
         ``(mu_v (n,) in the model's dtype, IPMResult)``.
     """
-    out_dtype = model.critic_head.dtype
+    out_dtype = model.critic_weights().dtype
     with jax.enable_x64(True):
         f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
         model64, tr64 = jax.tree.map(f64, (model, tr))
@@ -119,7 +119,7 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
         step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), r @ Jr)
         return mu_u - step.reshape(n, 2)
 
-    mu_u = jax.lax.fori_loop(0, iters, body, model.actor_head)
+    mu_u = jax.lax.fori_loop(0, iters, body, model.actor_weights())
     r, _ = resid(mu_u)
     return mu_u, jnp.sqrt(jnp.mean(r**2))
 

@@ -73,12 +73,12 @@ class LinearHeads(ValueModel):
     actor_field: ClassVar[str] = ""
     qp_whiten: ClassVar[bool] = False
 
-    @property
-    def critic_head(self) -> Float[Array, " p"]:
+    def critic_weights(self) -> Float[Array, " p"]:
+        """The critic head (the field named ``critic_field``)."""
         return getattr(self, self.critic_field)
 
-    @property
-    def actor_head(self) -> Float[Array, "p_u 2"]:
+    def actor_weights(self) -> Float[Array, "p_u 2"]:
+        """The actor head (the field named ``actor_field``)."""
         return getattr(self, self.actor_field)
 
     def critic_features(self, x: Float[Array, "N 2"]) -> Float[Array, "N p"]:
