@@ -358,7 +358,8 @@ def test_cli_one_line_errors(tmp_path):
 
 
 def test_cli_run_writes_metrics_and_figures(tmp_path):
-    from hjb_jax.cli.compose import ComposeConfig, run
+    from hjb_jax.config.compose import ComposeConfig
+    from hjb_jax.runs.compose import run_compose as run
 
     cfg = ComposeConfig(controller="oracle", episodes=2, out_dir=str(tmp_path), gif_stride=20,
                         timing_calls=20)
