@@ -8,11 +8,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from hjb_jax.primitive import library as L
 from hjb_jax.cli.library import main as library_main
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.geometry import make_shape
 from hjb_jax.models.gp import GPModel, disc_base_points
+from hjb_jax.primitive import library as L
 from hjb_jax.primitive.core import Primitive, save_primitive
 
 
@@ -71,8 +71,9 @@ def test_resolve_and_errors(lib, capsys):
 
 
 def test_compose_takes_primitives_by_name(lib):
-    from hjb_jax.cli.compose import ComposeConfig, build_controller
-    from hjb_jax.config.schema import ConfigError
+    from hjb_jax.checks import ConfigError
+    from hjb_jax.config.compose import ComposeConfig
+    from hjb_jax.runs.compose import build_controller
     from hjb_jax.scenarios.street import street_scene
 
     cfg = ComposeConfig(library=str(lib), goal="goal", obstacle="sweep/0-car")

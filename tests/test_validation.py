@@ -22,6 +22,7 @@ from hjb_jax import config as C
 from hjb_jax.compose import composer as Cm
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.geometry import make_shape
+from hjb_jax.models.base import ValueModel
 from hjb_jax.models.gp import GPModel, disc_base_points
 from hjb_jax.primitive.core import Primitive, PrimitiveLoadError, load_primitive, save_primitive
 from hjb_jax.qcqp import exact as qcqp
@@ -141,7 +142,7 @@ def test_make_composer_and_element_spec_reject_bad_elements(scene):
             Cm.ElementSpec(car, name="car", **kw)
 
 
-class NanInside(eqx.Module):
+class NanInside(ValueModel):
     """A model whose output is NaN within 1 m of the element (inside its trusted disc)."""
 
     def value(self, x):
@@ -171,6 +172,9 @@ def test_compose_step_flags_non_finite_states(scene):
         assert not bool(info.feasible), (agent, obs, g)
     u, _ = step(comp, jnp.asarray([NAN, 0.0]), jnp.zeros((1, 2)), jnp.asarray(g0))
     np.testing.assert_array_equal(np.asarray(u), 0.0)
+    # a model that does not implement the ValueModel interface is refused by name
+    with pytest.raises(ValueError, match="ValueModel"):
+        Cm.ElementSpec(eqx.tree_at(lambda t: t.model, car, object()))
     # a model output that is NaN inside the trusted disc: the row is out, and flagged
     nan_car = eqx.tree_at(lambda t: t.model, car, NanInside())
     comp = Cm.make_composer([specs[0], Cm.ElementSpec(nan_car)])

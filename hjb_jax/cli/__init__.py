@@ -77,9 +77,9 @@ def run_cli(fn):
     term and the last good checkpoint."""
     from omegaconf.errors import OmegaConfBaseException
 
-    from hjb_jax.runs.checkpoint import CheckpointError
-    from hjb_jax.config.schema import ConfigError
+    from hjb_jax.checks import ConfigError
     from hjb_jax.primitive.core import PrimitiveLoadError
+    from hjb_jax.runs.checkpoint import CheckpointError
 
     quiet_logs()
     compile_cache()

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hjb_jax.checks import check_pair
+from hjb_jax.models.base import ValueModel
 from hjb_jax.primitive.core import Primitive
 
 __all__ = ["ElementSpec"]
@@ -47,6 +48,9 @@ class ElementSpec:
             if not hasattr(self.primitive, f):
                 raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
                                  f"(missing {f!r}; got {type(self.primitive).__name__})")
+        if not isinstance(self.primitive.model, ValueModel):
+            raise ValueError(f"element '{label}': the primitive's model must implement hjb_jax.models.ValueModel "
+                             f"(value, policy, value_policy, prepared; got {type(self.primitive.model).__name__})")
         pos = np.asarray(check_pair(f"element '{label}': position", self.position))
         vel = np.asarray(check_pair(f"element '{label}': velocity", self.velocity))
         th = float(self.heading)

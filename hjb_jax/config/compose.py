@@ -1,0 +1,62 @@
+"""``hjb-compose``'s configuration: the schema and its range checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hjb_jax.checks import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
+from hjb_jax.scenarios.street import StreetCrossing, validate_street_crossing
+
+
+@dataclass
+class ComposeConfig:
+    """Every key of ``hjb-compose`` (Hydra structured config: unknown keys fail).
+
+    ``p``, ``c``, ``V_min``, ``domain_margin`` and ``pullback`` configure the learned
+    composer (:func:`hjb_jax.compose.composer.make_composer`); ``c`` is also the oracle's CBF
+    rate and ``oracle_margin`` its distance margin beyond the agent radius.
+    """
+
+    scenario: StreetCrossing = field(default_factory=StreetCrossing)
+    goal: str | None = None
+    obstacle: str | None = None
+    library: str | None = None  # with it, goal and obstacle are primitive names in this library
+    controller: str = "learned"
+    episodes: int = 100
+    seed: int = 0
+    out_dir: str = "outputs/compose"
+    p: float = 1.0
+    c: float = 1.0
+    V_min: float = 0.6
+    domain_margin: float = 1.0
+    pullback: float = 0.6
+    oracle_margin: float = 0.05
+    cbf_tol: float = 0.01
+    figures: bool = True
+    gif: bool = True
+    gif_stride: int = 3
+    timing_calls: int = 300
+
+
+def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
+    """Range checks of ``hjb-compose``'s config, one line naming the field."""
+    if cfg.controller not in ("learned", "oracle"):
+        raise ConfigError(f"controller must be learned or oracle (got {cfg.controller!r})")
+    if cfg.controller == "learned":
+        for k in ("goal", "obstacle"):
+            if not getattr(cfg, k):
+                raise ConfigError(f"controller=learned needs {k}=DIR (a primitive directory "
+                                  "written by hjb-train)")
+    for k in ("episodes", "gif_stride", "timing_calls"):
+        check_int_at_least(k, getattr(cfg, k), 1)
+    if not 0.0 < check_finite("p", cfg.p) <= 1.0:
+        raise ConfigError(f"p must be in (0, 1] (got {cfg.p})")
+    check_positive("c", cfg.c)
+    if float(cfg.c) * float(cfg.scenario.dt) >= 1.0:
+        raise ConfigError(f"c * scenario.dt must be < 1 (got c={cfg.c}, dt={cfg.scenario.dt})")
+    for k in ("V_min", "domain_margin", "oracle_margin", "cbf_tol"):
+        check_nonneg(k, getattr(cfg, k))
+    if not 0.0 < check_finite("pullback", cfg.pullback) <= 1.0:
+        raise ConfigError(f"pullback must be in (0, 1] (got {cfg.pullback})")
+    validate_street_crossing(cfg.scenario)
+    return cfg

@@ -1,0 +1,122 @@
+"""Figures of a street-crossing episode: snapshots with the composed safety value, and a GIF."""
+
+from __future__ import annotations
+
+import math
+
+from hjb_jax.scenarios.street import StreetCrossing
+
+
+def _safety_field(controller, cars, xs, ys):
+    """min over active obstacles of h_j on a grid (NaN where none is active)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    X, Y = np.meshgrid(xs, ys)
+    pts = jnp.asarray(np.stack([X.ravel(), Y.ravel()], -1), jnp.float32)
+    h, act = jax.jit(jax.vmap(lambda a, e: controller.step(a, e)[1][1:3], in_axes=(0, None)))(
+        pts, jnp.asarray(cars))
+    h = np.where(np.asarray(act), np.asarray(h), np.inf).min(-1)
+    return X, Y, np.where(np.isfinite(h), h, np.nan).reshape(X.shape)
+
+
+def _car_outline(scene, pos, heading):
+    import numpy as np
+
+    o = np.asarray(scene.car_shape.outline())
+    c, s = math.cos(heading), math.sin(heading)
+    return o @ np.array([[c, s], [-s, c]]) + pos
+
+
+def _setup_axes(ax, scene, cfg: StreetCrossing):
+    import numpy as np
+    from matplotlib.patches import Polygon as MPoly
+
+    hgt = cfg.car_size[1]
+    for y in cfg.lane_y:
+        ax.axhspan(y - 0.5 * hgt, y + 0.5 * hgt, color="0.85", zorder=0)
+    g = np.asarray(scene.goal_shape.outline()) + np.asarray(scene.goal_position)
+    ax.add_patch(MPoly(g, closed=True, fc="tab:green", alpha=0.35, ec="tab:green", zorder=1))
+    xs = [cfg.start[0], cfg.goal[0]]
+    ax.set_xlim(min(xs) - 12.0, max(xs) + 12.0)
+    ys = [cfg.start[1], cfg.goal[1]] + list(cfg.lane_y)
+    ax.set_ylim(min(ys) - 2.0, max(ys) + 2.0)
+    ax.set_aspect("equal")
+
+
+def scene_snapshot(out_file, scene, cfg: StreetCrossing, ep, k: int, controller=None, title: str = ""):
+    """Episode ``ep`` (one seed, numpy) at step ``k``: cars, path, agent, goal, and the
+    contours of ``min_j h_j`` (the controller's composed safety value) if given."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.patches import Circle as MCircle
+    from matplotlib.patches import Polygon as MPoly
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    _setup_axes(ax, scene, cfg)
+    cars = np.asarray(ep.cars[k])
+    if controller is not None:
+        x0, x1 = ax.get_xlim()
+        y0, y1 = ax.get_ylim()
+        X, Y, H = _safety_field(controller, cars, np.linspace(x0, x1, 121), np.linspace(y0, y1, 71))
+        if np.isfinite(H).any():
+            cs = ax.contourf(X, Y, H, levels=16, cmap="magma", alpha=0.45, zorder=1)
+            if np.nanmin(H) < 0.0 < np.nanmax(H):
+                ax.contour(X, Y, H, levels=[0.0], colors="red", linewidths=1.2, zorder=2)
+            fig.colorbar(cs, ax=ax, shrink=0.8, label="min_j h_j over active obstacles")
+    for j in range(cars.shape[0]):
+        ax.add_patch(MPoly(_car_outline(scene, cars[j], float(scene.headings[j])), closed=True,
+                           fc="tab:blue", ec="k", alpha=0.8, zorder=3))
+    trail = np.asarray(ep.agent[: k + 1])
+    ax.plot(trail[:, 0], trail[:, 1], "-", color="tab:orange", lw=1.5, zorder=4)
+    ax.add_patch(MCircle(trail[-1], max(float(scene.agent_radius), 0.1), fc="tab:orange", ec="k",
+                         zorder=5))
+    ax.set_title(title or f"step {k} (t = {k * float(scene.dt):.1f} s)")
+    fig.tight_layout()
+    fig.savefig(str(out_file), dpi=110)
+    plt.close(fig)
+
+
+def scene_animation(out_file, scene, cfg: StreetCrossing, ep, last: int, stride: int = 3, title: str = ""):
+    """GIF of one episode up to step ``last`` (every ``stride``-th step), via pillow."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.patches import Circle as MCircle
+    from matplotlib.patches import Polygon as MPoly
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    _setup_axes(ax, scene, cfg)
+    J = scene.n_cars
+    heads = np.asarray(scene.headings)
+    cars = np.asarray(ep.cars)
+    agent = np.asarray(ep.agent)
+    patches = [ax.add_patch(MPoly(_car_outline(scene, cars[0, j], heads[j]), closed=True,
+                                  fc="tab:blue", ec="k", alpha=0.8, zorder=3)) for j in range(J)]
+    (line,) = ax.plot([], [], "-", color="tab:orange", lw=1.5, zorder=4)
+    dot = ax.add_patch(MCircle(agent[0], max(float(scene.agent_radius), 0.1), fc="tab:orange",
+                               ec="k", zorder=5))
+    ttl = ax.set_title("")
+    frames = list(range(0, last + 1, stride))
+    if frames[-1] != last:
+        frames.append(last)
+
+    def draw(k):
+        for j in range(J):
+            patches[j].set_xy(_car_outline(scene, cars[k, j], heads[j]))
+        line.set_data(agent[: k + 1, 0], agent[: k + 1, 1])
+        dot.set_center(agent[k])
+        ttl.set_text(f"{title}  t = {k * float(scene.dt):.1f} s")
+        return [*patches, line, dot, ttl]
+
+    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    fps = max(1, round(1.0 / (float(scene.dt) * stride)))
+    anim.save(str(out_file), writer=PillowWriter(fps=fps), dpi=70)
+    plt.close(fig)
