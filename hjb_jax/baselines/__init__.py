@@ -1,7 +1,7 @@
 """Baselines the composed primitives are compared with (MATH.md section 7): brax and SB3 PPO,
 and the element task's brax and gymnasium faces.
 
-Layer 8: imports the library and ``config`` (the gymnasium face validates its keyword arguments there).
+Layer 9: imports the library and ``config`` (the gymnasium face validates its keyword arguments there).
 """
 
 

@@ -1,6 +1,6 @@
 """Run configuration: schema dataclasses, validation, and ``build(cfg)`` (the one place objects are made).
 
-Layer 7: imports every library layer below it (to build objects); Hydra lives in ``hjb_jax.cli``.
+Layer 8: imports every library layer below it (to build objects); Hydra lives in ``hjb_jax.cli``.
 The shared number checks and ``ConfigError`` are in ``hjb_jax.checks`` (layer 0).
 """
 

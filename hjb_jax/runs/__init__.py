@@ -1,4 +1,4 @@
 """One training run end to end (``pipeline``) and its train-state checkpoints.
 
-Layer 9: imports the library and ``config``.
+Layer 10: imports the library, ``config`` and ``baselines``.
 """

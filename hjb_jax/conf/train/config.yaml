@@ -8,13 +8,9 @@ defaults:
   - override hydra/launcher: joblib   # --multirun jobs run in parallel on the local cores
   - _self_
 
-discount: 0.1
-u_max: 1.0
-seed: 0
+# Every key not set here keeps the default of hjb_jax.config.schema.TrainConfig (discount 0.1,
+# u_max 1, seed 0, progress, figures, reference auto): defaults are written there only.
 out_dir: outputs/train/${element.kind}-${model.type}-s${seed}
-progress: true
-figures: true
-reference: auto
 
 hydra:
   run:

@@ -1,2 +1,2 @@
-q: 0.5
-r: 1.0
+# Eq. (2) with q = 0.5 and R = r I, r = 1: the defaults of hjb_jax.config.schema.CostConfig.
+{}

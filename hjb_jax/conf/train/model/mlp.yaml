@@ -5,6 +5,4 @@ defaults:
   - override /trainer: mlp
 
 model:
-  type: mlp
-  width: 64
-  depth: 2
+  type: mlp   # width 64, depth 2: ModelConfig's defaults

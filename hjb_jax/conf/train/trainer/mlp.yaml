@@ -7,8 +7,5 @@
 # alone (trainer=mlp_adam) reached 0.42 / 0.90.
 name: mlp
 rule: distill
-epochs: 1
-n_envs: 800
-n_steps: 50
 # trainer.distill.{fit_steps, fit_batch, lr, w_grad} and trainer.subsolution.* keep their
 # defaults (hjb_jax.learn.rules.DistillSettings / SubsolutionSettings).

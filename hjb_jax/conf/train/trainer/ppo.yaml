@@ -9,25 +9,8 @@
 trainer:
   name: ppo
   rule: ppo
-  ppo:
-    num_timesteps: 1000000
-    num_envs: 256
-    batch_size: 256
-    num_minibatches: 8
-    unroll_length: 10
-    num_updates_per_batch: 4
-    learning_rate: 1e-3
-    entropy_cost: 1e-3
-    discounting: null
-    gae_lambda: 0.95
-    clipping_epsilon: 0.2
-    reward_scaling: 1.0
-    normalize_observations: true
-    policy_hidden: [64, 64]
-    value_hidden: [64, 64]
-    activation: swish
-    num_evals: 10
-    exit_penalty: null
-    action_bound: null   # null: u_max; e.g. 3.0 lets |u*| exceed u_max behind a moving element
+  # trainer.ppo.* keep the defaults of hjb_jax.config.schema.PPOConfig (brax's arguments: 1M steps,
+  # 256 envs, 64x64 swish networks, lr 1e-3, ...); e.g. trainer.ppo.action_bound=3.0 lets |u*|
+  # exceed u_max behind a moving element.
 model:
   type: ppo

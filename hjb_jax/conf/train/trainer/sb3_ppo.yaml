@@ -17,16 +17,8 @@ trainer:
     num_updates_per_batch: 10
     learning_rate: 3e-4
     entropy_cost: 0.0
-    discounting: null
-    gae_lambda: 0.95
-    clipping_epsilon: 0.2
-    reward_scaling: 1.0
     normalize_observations: false
-    policy_hidden: [64, 64]
-    value_hidden: [64, 64]
     activation: tanh
-    num_evals: 10
-    exit_penalty: null
-    action_bound: null
+    # the rest: hjb_jax.config.schema.PPOConfig's defaults
 model:
   type: ppo
