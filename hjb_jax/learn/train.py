@@ -2,9 +2,11 @@
 
 One epoch = ``n_envs`` episodes stepped ``n_steps`` times (``env.rollout_explore``:
 vmap over episodes, ``lax.scan`` over time) then one call of the update rule
-(``hjb_jax.learn.rules``). Epochs are a ``lax.scan`` too; the jit boundary is one
-*chunk* of epochs, and the Python loop over chunks exists only for the progress
-bar, logging and checkpoints. Every random number derives from ``seed``: the
+(``hjb_jax.learn.rules``). Epochs are a ``lax.scan`` too. :func:`make_train` is that
+program as a pure function of the element (purejaxrl's ``make_train``); the jit
+boundary is one *chunk* of epochs, compiled once per argument signature
+(:func:`compiled_program`), and the Python loop over chunks in :func:`train`
+exists only for the progress bar, logging and checkpoints. Every random number derives from ``seed``: the
 epoch keys are ``split(PRNGKey(seed), epochs)`` whatever the chunking, so a
 resumed run reproduces an uninterrupted one.
 """
