@@ -23,6 +23,7 @@ from hjb_jax.element.dynamics import ElementDynamics
 from hjb_jax.element.env import EnvParams
 from hjb_jax.learn.rules import Task, UpdateRule, first_order, maximal_subsolution, subsolution_distill
 from hjb_jax.models.base import ValueModel
+from hjb_jax.models.bspline import BSplineModel
 from hjb_jax.models.gp import GPModel, disc_base_points
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.reference.choice import Reference, choose_reference
@@ -104,9 +105,11 @@ def _gp(cfg: TrainConfig) -> GPModel:
 
 
 def build_model(cfg: TrainConfig, key=None) -> ValueModel:
-    """The untrained GP or MLP of ``cfg.model``."""
+    """The untrained GP, B-spline or MLP of ``cfg.model``."""
     if cfg.model.type == "gp":
         return _gp(cfg)
+    if cfg.model.type == "bspline":
+        return BSplineModel.on_disc(cfg.env.domain_radius, cfg.model.knot_spacing, smoothness=cfg.model.smoothness)
     key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
     q = float(cfg.cost.q)
     scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0

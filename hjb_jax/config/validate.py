@@ -68,8 +68,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                       "(|v| + sqrt(|v|^2 + 2q)): V will be overestimated where |u*| is larger "
                       "(MATH.md section 2)", stacklevel=2)
     m = cfg.model
-    if m.type not in ("gp", "mlp", "ppo"):
-        raise ConfigError(f"model.type must be gp, mlp or ppo (got {m.type!r})")
+    if m.type not in ("gp", "bspline", "mlp", "ppo"):
+        raise ConfigError(f"model.type must be gp, bspline, mlp or ppo (got {m.type!r})")
+    check_positive("model.knot_spacing", m.knot_spacing)
+    check_nonneg("model.smoothness", m.smoothness)
     check_positive("model.spacing", m.spacing)
     check_positive("model.lengthscale", m.lengthscale)
     check_positive("model.jitter", m.jitter)

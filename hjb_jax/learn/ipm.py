@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from hjb_jax.models.rows import as_rows
+
 
 class IPMResult(NamedTuple):
     """Solution and diagnostics.
@@ -54,14 +56,16 @@ def _max_step(v, dv):
     return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
 
-def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n"],
+def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
              b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
              reg: float = 1e-9) -> IPMResult:
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
         P: (n, n) SPD Hessian.  c: (n,) linear term.
-        A: (M, n) constraint rows (scale them to unit norm for conditioning).
+        A: (M, n) constraint rows: an array, or a ``DenseRows`` / ``SparseRows``
+            (``hjb_jax.models.rows``; the products then cost what the rows cost). Scale
+            them to unit norm for conditioning.
         b: (M,) right-hand sides.
         iters: most predictor-corrector iterations (the loop stops early once the primal
             residual is below ``tol``, the mean gap below ``0.1 tol`` and the dual residual
@@ -72,25 +76,26 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
             moving car (V rel. RMSE 0.097 instead of 0.05); 1e-9 converges in ~20
             iterations.
     """
+    A = as_rows(A)
     n, M = c.shape[0], b.shape[0]
     dt = c.dtype
     z = jnp.zeros(n, dt)
-    s = jnp.maximum(b - A @ z, 1.0)
+    s = jnp.maximum(b - A.matvec(z), 1.0)
     y = jnp.ones(M, dt)
     eye = jnp.eye(n, dtype=dt)
 
     def newton(z, s, y, rc):
-        rd = P @ z + c + y @ A
-        rp = A @ z + s - b
+        rd = P @ z + c + A.rmatvec(y)
+        rp = A.matvec(z) + s - b
         w = y / s
-        H = P + (A.T * w) @ A
+        H = P + A.gram(w)
         H = H + reg * (jnp.trace(H) / n) * eye
         L = jnp.linalg.cholesky(H)
 
         def solve(rc):
-            rhs = -rd - (w * rp - rc / s) @ A
+            rhs = -rd - A.rmatvec(w * rp - rc / s)
             dz = jax.scipy.linalg.cho_solve((L, True), rhs)
-            ds = -rp - A @ dz
+            ds = -rp - A.matvec(dz)
             dy = -(rc + y * ds) / s
             return dz, ds, dy
 
@@ -112,11 +117,11 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         return jax.tree.map(lambda o, n_: jnp.where(bad, o, n_), (z, s, y), new)
 
     def dual_residual(z, y):
-        aty = y @ A
+        aty = A.rmatvec(y)
         return jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
 
     def small(z, s, y):
-        pres = jnp.max(jnp.abs(A @ z + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
+        pres = jnp.max(jnp.abs(A.matvec(z) + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
         dres = dual_residual(z, y)
         # Stop once primal feasible with the gap closed. The dual residual need only be within
         # the ``converged`` bound (1e2 tol): on hard data it stalls near 3e-5 while the gap
@@ -133,7 +138,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A: Float[Array, "M n
         return (k + 1,) + body(k, (z, s, y))
 
     n_it, z, s, y = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y))
-    pres = jnp.max(jnp.maximum(A @ z - b, 0.0), initial=0.0)
+    pres = jnp.max(jnp.maximum(A.matvec(z) - b, 0.0), initial=0.0)
     dres = dual_residual(z, y)
     gap = jnp.dot(s, y) / max(M, 1)
     ok = ((pres <= tol * (1 + jnp.max(jnp.abs(b), initial=0.0)))

@@ -19,12 +19,13 @@ import jax.numpy as jnp
 
 from hjb_jax.learn.ipm import solve_qp
 from hjb_jax.models.base import LinearHeads
+from hjb_jax.models.rows import DenseRows, combine, concat_rows
 
 
 def _unit_rows(A, b):
-    n = jnp.linalg.norm(A, axis=1)
+    n = A.norms()
     s = jnp.where(n > 1e-12, 1.0 / jnp.maximum(n, 1e-12), 1.0)
-    return A * s[:, None], b * s
+    return A.scale(s), b * s
 
 
 def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity: int, max_contacts: int):
@@ -56,34 +57,36 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
 
 
 def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten):
-    J = model.critic_features(tr.x)
-    D = model.critic_directional(tr.x, tr.xdot)
-    A1 = -(D - task.discount * J)
+    J = model.critic_rows(tr.x)
+    D = model.critic_directional_rows(tr.x, tr.xdot)
+    A1 = combine(D, J, -1.0, task.discount)
     b1 = tr.cost
     # Contact rows: inactive padding (0 mu <= 1) where the transition did not terminate.
     # The first ``max_contacts`` terminated transitions (static shape); padding rows
     # ``0 mu <= 1`` fill the rest.
     idx = jnp.argsort(~tr.terminated, stable=True)[:max_contacts]
     term = tr.terminated[idx]
-    A2 = jnp.where(term[:, None], model.critic_features(tr.x_next[idx]), 0.0)
+    A2 = model.critic_rows(tr.x_next[idx]).scale(term.astype(b1.dtype))
     b2 = jnp.where(term, 0.0, 1.0)
-    A3 = -J[:n_positivity]
-    b3 = jnp.zeros(A3.shape[0], b1.dtype)
-    A = jnp.concatenate([A1, A2, A3])
+    n_pos = min(n_positivity, J.m)
+    A3 = J.take(jnp.arange(n_pos)).scale(-jnp.ones(n_pos, b1.dtype))
+    b3 = jnp.zeros(n_pos, b1.dtype)
+    A = concat_rows([A1, A2, A3])
     b = jnp.concatenate([b1, b2, b3])
-    w = jnp.mean(J, 0)
+    w = J.rmatvec(jnp.full(J.m, 1.0 / J.m, b1.dtype))
     if whiten:
         # Solve in coordinates where the features on the data are orthonormal
         # (head = T z), dropping directions the data cannot see. MLP features are
         # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
         # singular even in float64.
-        _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
+        _, S, Vt = jnp.linalg.svd(J.dense(), full_matrices=False)
         keep = S > 1e-7 * S[0]
         T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
-        A, w = A @ T, w @ T
+        A, w = DenseRows(A.dense() @ T), w @ T
+        P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(w.shape[0], dtype=w.dtype)
+    else:
+        P = model.qp_penalty(reg * jnp.mean(jnp.abs(w)))
     A, b = _unit_rows(A, b)
-    n = w.shape[0]
-    P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(n, dtype=w.dtype)
     res = solve_qp(P, -w, A, b, iters=iters)
     z = T @ res.z if whiten else res.z
     return z, res
@@ -102,21 +105,21 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
     V = model.value(tr.x)
     gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
     a_critic = tr.cost + gV - task.discount * V
-    J = model.actor_features(tr.x)
-    N, n = J.shape
+    J = model.actor_rows(tr.x)
+    n = model.actor_weights().shape[0]
 
     def resid(mu_u):
-        us = J @ mu_u
+        us = J.matmat(mu_u)
         du = tr.u - us
         return 0.5 * jnp.einsum("ni,ij,nj->n", du, R, du) - a_critic, us
 
     def body(_, mu_u):
         r, us = resid(mu_u)
         g = (us - tr.u) @ R.T  # dr/du*, (N, 2)
-        Jr = (J[:, :, None] * g[:, None, :]).reshape(N, 2 * n)
-        H = Jr.T @ Jr
+        Jr = J.outer(g)  # rows of dr/d mu_u, over the 2n entries of mu_u
+        H = Jr.gram(jnp.ones_like(r))
         lam = damping * jnp.trace(H) / (2 * n)
-        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), r @ Jr)
+        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), Jr.rmatvec(r))
         return mu_u - step.reshape(n, 2)
 
     mu_u = jax.lax.fori_loop(0, iters, body, model.actor_weights())

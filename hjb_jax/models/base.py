@@ -22,7 +22,10 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from hjb_jax.models.rows import DenseRows
 
 
 class ValueModel(eqx.Module):
@@ -93,6 +96,24 @@ class LinearHeads(ValueModel):
     def actor_features(self, x: Float[Array, "N 2"]) -> Float[Array, "N p_u"]:
         """Rows ``psi(x_i)`` with ``u*(x_i) = psi(x_i) @ actor_head``."""
         raise NotImplementedError
+
+    # --- the same rows as row objects (``hjb_jax.models.rows``); a local basis returns sparse ones
+    def critic_rows(self, x: Float[Array, "N 2"]):
+        """``critic_features`` as rows (dense here)."""
+        return DenseRows(self.critic_features(x))
+
+    def critic_directional_rows(self, x: Float[Array, "N 2"], d: Float[Array, "N 2"]):
+        """``critic_directional`` as rows, over the same columns as ``critic_rows(x)``."""
+        return DenseRows(self.critic_directional(x, d))
+
+    def actor_rows(self, x: Float[Array, "N 2"]):
+        """``actor_features`` as rows."""
+        return DenseRows(self.actor_features(x))
+
+    def qp_penalty(self, scale) -> Float[Array, "p p"]:
+        """The QP's regulariser on the critic head: ``scale I`` (a ridge) unless a model needs more."""
+        p = self.critic_weights().shape[0]
+        return scale * jnp.eye(p, dtype=self.critic_weights().dtype)
 
     def with_heads(self, critic_head=None, actor_head=None):
         """A copy with the linear heads replaced (``None`` keeps one)."""

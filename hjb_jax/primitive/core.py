@@ -24,6 +24,7 @@ import numpy as np
 
 from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
+from hjb_jax.models.bspline import BSplineModel
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.models.ppo import PPOModel
@@ -83,6 +84,9 @@ def model_spec(model) -> dict[str, Any]:
         return {"type": "mlp", "width": int(model.width),
                 "depth": int(model.depth), "input_scale": float(model.input_scale),
                 "value_scale": float(model.value_scale)}
+    if isinstance(model, BSplineModel):
+        return {"type": "bspline", "lo": np.asarray(model.lo).tolist(), "spacing": float(model.spacing),
+                "shape": list(model.shape), "smoothness": float(model.smoothness), "m": int(model.w_u.shape[1])}
     if isinstance(model, PPOModel):
         return {"type": "ppo", "policy_sizes": model.policy_sizes, "value_sizes": model.value_sizes,
                 "activation": model.activation, "squash": model.squash}
@@ -97,9 +101,11 @@ def _skeleton(spec: dict[str, Any]):
     if spec["type"] == "mlp":
         return MLPModel(jax.random.PRNGKey(0), spec["width"], spec["depth"], spec["input_scale"],
                         spec["value_scale"])
+    if spec["type"] == "bspline":
+        return BSplineModel(spec["lo"], spec["spacing"], spec["shape"], m=spec["m"], smoothness=spec["smoothness"])
     if spec["type"] == "ppo":
         return PPOModel.skeleton(spec["policy_sizes"], spec["value_sizes"], spec["activation"], spec["squash"])
-    raise ValueError(f"primitive.json: model.type must be 'gp', 'mlp' or 'ppo' (got {spec['type']!r})")
+    raise ValueError(f"primitive.json: model.type must be 'gp', 'bspline', 'mlp' or 'ppo' (got {spec['type']!r})")
 
 
 def save_primitive(directory, prim: Primitive, config: dict | None = None,

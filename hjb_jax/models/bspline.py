@@ -1,0 +1,197 @@
+"""A tensor-product cubic B-spline critic and actor: a basis with local support (MATH.md section 9).
+
+    V(x) = sum_j B_j(x) w_V[j],     u*(x) = sum_j B_j(x) W_u[j],
+
+with ``B_j(x) = prod_k b((x_k - c_jk) / h)`` the uniform cubic B-spline of
+spacing ``h`` centred on the grid node ``c_j``, for any state dimension ``d``.
+At a point only ``4^d`` of the ``B_j`` are non-zero (16 in 2-D, 64 in 3-D), so a
+constraint row of the maximal-subsolution QP touches ``4^d`` weights: the rows
+are :class:`hjb_jax.models.rows.SparseRows` and the QP's Newton matrix costs
+``O(M 16^d)`` to form instead of ``O(M n^2)``. ``V`` is C^2, and ``grad V`` is
+the exact derivative of the basis (``jax.grad`` of ``value1`` gives the same).
+
+The grid covers the box ``[lo, lo + (shape - 3) h]^d`` on which every point has
+its four nodes per axis; a point outside it is read on the polynomial piece of
+the nearest cell (extrapolation), so a primitive is trusted only inside its
+training domain, as for the GP.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from hjb_jax.models.base import LinearHeads, ValueModel
+from hjb_jax.models.rows import SparseRows
+
+
+def _cubic(t: Float[Array, "..."]) -> tuple[Float[Array, "... 4"], Float[Array, "... 4"]]:
+    """The four uniform cubic B-spline pieces at local coordinate ``t`` in [0, 1), and their derivatives."""
+    t2, t3 = t * t, t * t * t
+    b = jnp.stack([(1 - t) ** 3, 3 * t3 - 6 * t2 + 4, -3 * t3 + 3 * t2 + 3 * t + 1, t3], -1) / 6.0
+    db = jnp.stack([-3 * (1 - t) ** 2, 9 * t2 - 12 * t, -9 * t2 + 6 * t + 3, 3 * t2], -1) / 6.0
+    return b, db
+
+
+def grid_for(radius: float, spacing: float, d: int = 2) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Grid origin ``lo`` (d,) and node counts for the cube ``[-radius, radius]^d`` at ``spacing``.
+
+    The first node sits one spacing below ``-radius`` and there are two nodes past
+    ``+radius``, so every point of the cube has its four nodes per axis.
+    """
+    if not (spacing > 0 and radius > 0 and d >= 1):
+        raise ValueError(f"model.spacing and the domain radius must be > 0 and d >= 1 (got {spacing}, {radius}, {d})")
+    cells = int(np.ceil(2 * radius / spacing - 1e-9))
+    lo = np.full(d, -radius - spacing, np.float32)
+    return lo, (cells + 3,) * d
+
+
+class BSplineModel(LinearHeads):
+    """Cubic B-spline critic and actor on a regular grid (see the module docstring).
+
+    Attributes:
+        lo: (d,) position of grid node 0 along each axis.
+        spacing: () node spacing ``h``.
+        w_v: (n,) critic weights, ``n = prod(shape)``, nodes in C order.
+        w_u: (n, m) actor weights (``m`` inputs).
+        shape: static node count per axis.
+        smoothness: static weight of the second-difference penalty in the critic QP,
+            relative to its ridge (0: ridge only).
+    """
+
+    lo: Float[Array, " d"]
+    spacing: Float[Array, ""]
+    w_v: Float[Array, " n"]
+    w_u: Float[Array, "n m"]
+    shape: tuple[int, ...] = eqx.field(static=True)
+    smoothness: float = eqx.field(static=True, default=0.0)
+    critic_field: ClassVar[str] = "w_v"
+    actor_field: ClassVar[str] = "w_u"
+
+    def __init__(self, lo, spacing, shape, w_v=None, w_u=None, m: int = 2, smoothness: float = 0.0):
+        self.lo = jnp.asarray(lo, jnp.float32)
+        self.spacing = jnp.asarray(spacing, jnp.float32)
+        self.shape = tuple(int(s) for s in shape)
+        if len(self.shape) != self.lo.shape[0] or min(self.shape) < 4:
+            raise ValueError(f"BSplineModel: shape {self.shape} must have one entry >= 4 per axis of lo "
+                             f"{self.lo.shape}")
+        self.smoothness = float(smoothness)
+        n = int(np.prod(self.shape))
+        self.w_v = jnp.zeros(n, jnp.float32) if w_v is None else jnp.asarray(w_v, jnp.float32)
+        self.w_u = jnp.zeros((n, m), jnp.float32) if w_u is None else jnp.asarray(w_u, jnp.float32)
+
+    @classmethod
+    def on_disc(cls, radius: float, spacing: float, d: int = 2, m: int = 2, smoothness: float = 0.0) -> BSplineModel:
+        """Zero weights on the grid that covers ``[-radius, radius]^d`` (see :func:`grid_for`)."""
+        lo, shape = grid_for(radius, spacing, d)
+        return cls(lo, spacing, shape, m=m, smoothness=smoothness)
+
+    @property
+    def d(self) -> int:
+        return len(self.shape)
+
+    @property
+    def n_basis(self) -> int:
+        return int(np.prod(self.shape))
+
+    # --- the local view: (N, 4^d) node indices, values and directional derivatives
+    def _local(self, x: Float[Array, "N d"]):
+        d = self.d
+        u = (x - self.lo) / self.spacing  # node coordinates
+        hi = jnp.asarray([s - 3 for s in self.shape], u.dtype)
+        cell = jnp.clip(jnp.floor(u), 1.0, hi)  # nodes cell-1 .. cell+2 exist
+        t = u - cell
+        b, db = _cubic(t)  # (N, d, 4)
+        offs = np.asarray(list(itertools.product(range(4), repeat=d)), np.int32)  # (4^d, d)
+        strides = np.asarray([int(np.prod(self.shape[k + 1:])) for k in range(d)], np.int32)
+        node = cell.astype(jnp.int32)[:, None, :] - 1 + offs[None]  # (N, 4^d, d)
+        idx = jnp.sum(node * strides, -1)
+        ax = np.arange(d)
+        bs = b[:, ax[None, :], offs]  # (N, 4^d, d): b along axis k at offset offs[:, k]
+        dbs = db[:, ax[None, :], offs] / self.spacing
+        return idx, bs, dbs
+
+    def local_features(self, x: Float[Array, "N d"]) -> tuple[Int[Array, "N K"], Float[Array, "N K"]]:
+        """``(idx, B)``: the ``K = 4^d`` non-zero basis values at each point and their columns."""
+        idx, bs, _ = self._local(x)
+        return idx, jnp.prod(bs, -1)
+
+    def local_directional(self, x: Float[Array, "N d"], v: Float[Array, "N d"]):
+        """``(idx, dB)``: ``grad B_j(x_i) . v_i`` for the same columns as :meth:`local_features`."""
+        idx, bs, dbs = self._local(x)
+        d = self.d
+        out = 0.0
+        for k in range(d):  # product rule, one axis differentiated at a time
+            f = jnp.prod(jnp.where(np.arange(d) == k, dbs, bs), -1)
+            out = out + f * v[:, k:k + 1]
+        return idx, out
+
+    # --- ValueModel
+    def value_policy(self, x):
+        idx, B = self.local_features(x)
+        return jnp.sum(B * self.w_v[idx], -1), jnp.einsum("nk,nkm->nm", B, self.w_u[idx])
+
+    def value(self, x):
+        idx, B = self.local_features(x)
+        return jnp.sum(B * self.w_v[idx], -1)
+
+    def policy(self, x):
+        idx, B = self.local_features(x)
+        return jnp.einsum("nk,nkm->nm", B, self.w_u[idx])
+
+    def grad_value(self, x):
+        """The exact derivative of the basis: (N, d) -> (N, d)."""
+        idx, bs, dbs = self._local(x)
+        d = self.d
+        w = self.w_v[idx]
+        cols = [jnp.sum(jnp.prod(jnp.where(np.arange(d) == k, dbs, bs), -1) * w, -1) for k in range(d)]
+        return jnp.stack(cols, -1)
+
+    def value1(self, x):
+        return self.value(x[None])[0]
+
+    def policy1(self, x):
+        return self.policy(x[None])[0]
+
+    def trainable(self):
+        spec = ValueModel.trainable(self)
+        return eqx.tree_at(lambda m: (m.lo, m.spacing), spec, (False, False))
+
+    # --- LinearHeads: sparse rows
+    def critic_rows(self, x):
+        idx, B = self.local_features(x)
+        return SparseRows(idx, B, self.n_basis)
+
+    def critic_directional_rows(self, x, v):
+        idx, dB = self.local_directional(x, v)
+        return SparseRows(idx, dB, self.n_basis)
+
+    def actor_rows(self, x):
+        return self.critic_rows(x)
+
+    def qp_penalty(self, scale):
+        """``scale (I + smoothness sum_k D_k^T D_k)``, ``D_k`` the second differences of the weight
+        grid along axis ``k`` (a P-spline penalty): it damps the weights that few rows constrain."""
+        n = self.n_basis
+        P = np.eye(n)
+        if self.smoothness > 0:
+            for k, s in enumerate(self.shape):
+                D = np.diff(np.eye(s), 2, axis=0)  # (s - 2, s)
+                ops = [np.eye(t) for t in self.shape]
+                ops[k] = D.T @ D
+                L = ops[0]
+                for o in ops[1:]:
+                    L = np.kron(L, o)
+                P = P + self.smoothness * L
+        return scale * jnp.asarray(P, self.w_v.dtype)
+
+    def critic_features(self, x):
+        return self.critic_rows(x).dense()
+
+    def actor_features(self, x):
+        return self.critic_features(x)

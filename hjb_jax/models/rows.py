@@ -1,0 +1,144 @@
+"""Constraint and feature rows, dense or sparse, behind one small interface.
+
+The maximal-subsolution QP and the actor's Levenberg-Marquardt fit need three
+products with a matrix of rows ``A`` (M, n): ``A z``, ``A^T y`` and the weighted
+Gram matrix ``A^T diag(w) A``. A dense basis (the GP of Eq. (7), the MLP's heads)
+gives :class:`DenseRows`; a basis with local support (``hjb_jax.models.bspline``)
+gives :class:`SparseRows`, where row ``i`` holds ``k`` values at ``k`` distinct
+columns, so the three products cost ``O(M k)``, ``O(M k)`` and ``O(M k^2)``
+instead of ``O(M n)``, ``O(M n)`` and ``O(M n^2)``. Both are pytrees and work
+under ``jit`` and ``vmap``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+
+class DenseRows(eqx.Module):
+    """Rows as a dense (M, n) matrix."""
+
+    a: Float[Array, "M n"]
+
+    @property
+    def n(self) -> int:
+        return self.a.shape[1]
+
+    @property
+    def m(self) -> int:
+        return self.a.shape[0]
+
+    def matvec(self, z: Float[Array, " n"]) -> Float[Array, " M"]:
+        return self.a @ z
+
+    def rmatvec(self, y: Float[Array, " M"]) -> Float[Array, " n"]:
+        # ``y @ A``, not ``A.T @ y``: XLA's CPU backend runs the latter as a strided GEMV about
+        # 9x slower (measured at M = 44,000, n = 529, float64).
+        return y @ self.a
+
+    def gram(self, w: Float[Array, " M"]) -> Float[Array, "n n"]:
+        """``A^T diag(w) A``: (n, n)."""
+        return (self.a.T * w) @ self.a
+
+    def scale(self, s: Float[Array, " M"]) -> DenseRows:
+        """Row ``i`` times ``s_i``."""
+        return DenseRows(self.a * s[:, None])
+
+    def norms(self) -> Float[Array, " M"]:
+        return jnp.linalg.norm(self.a, axis=1)
+
+    def dense(self) -> Float[Array, "M n"]:
+        return self.a
+
+    def take(self, i: Int[Array, " K"]) -> DenseRows:
+        """Rows ``i`` (an index array or slice)."""
+        return DenseRows(self.a[i])
+
+    def matmat(self, Z: Float[Array, "n m"]) -> Float[Array, "M m"]:
+        return self.a @ Z
+
+    def outer(self, g: Float[Array, "M m"]) -> DenseRows:
+        """Row ``i`` becomes ``A_i kron g_i`` over ``n m`` columns (column ``j m + c``)."""
+        M, n = self.a.shape
+        return DenseRows((self.a[:, :, None] * g[:, None, :]).reshape(M, n * g.shape[1]))
+
+
+class SparseRows(eqx.Module):
+    """Row ``i`` is ``sum_j val[i, j] e_{idx[i, j]}``: ``k`` distinct columns per row.
+
+    Attributes:
+        idx: (M, k) column indices (distinct within a row).
+        val: (M, k) values.
+        n: static number of columns.
+    """
+
+    idx: Int[Array, "M k"]
+    val: Float[Array, "M k"]
+    n: int = eqx.field(static=True)
+
+    @property
+    def m(self) -> int:
+        return self.idx.shape[0]
+
+    def matvec(self, z: Float[Array, " n"]) -> Float[Array, " M"]:
+        return jnp.sum(self.val * z[self.idx], axis=1)
+
+    def rmatvec(self, y: Float[Array, " M"]) -> Float[Array, " n"]:
+        return jnp.zeros(self.n, self.val.dtype).at[self.idx].add(self.val * y[:, None])
+
+    def gram(self, w: Float[Array, " M"]) -> Float[Array, "n n"]:
+        """``A^T diag(w) A`` as a dense (n, n) matrix, assembled from the M k^2 products."""
+        blocks = (w[:, None, None] * self.val[:, :, None]) * self.val[:, None, :]
+        return jnp.zeros((self.n, self.n), self.val.dtype).at[self.idx[:, :, None], self.idx[:, None, :]].add(blocks)
+
+    def scale(self, s: Float[Array, " M"]) -> SparseRows:
+        return SparseRows(self.idx, self.val * s[:, None], self.n)
+
+    def norms(self) -> Float[Array, " M"]:
+        return jnp.linalg.norm(self.val, axis=1)  # the columns of a row are distinct
+
+    def dense(self) -> Float[Array, "M n"]:
+        """The (M, n) matrix (for tests and small problems)."""
+        rows = jnp.arange(self.m)[:, None]
+        return jnp.zeros((self.m, self.n), self.val.dtype).at[rows, self.idx].add(self.val)
+
+    def take(self, i: Int[Array, " K"]) -> SparseRows:
+        return SparseRows(self.idx[i], self.val[i], self.n)
+
+    def matmat(self, Z: Float[Array, "n m"]) -> Float[Array, "M m"]:
+        return jnp.einsum("ik,ikm->im", self.val, Z[self.idx])
+
+    def outer(self, g: Float[Array, "M m"]) -> SparseRows:
+        M, k = self.idx.shape
+        m = g.shape[1]
+        idx = (self.idx[:, :, None] * m + jnp.arange(m)[None, None, :]).reshape(M, k * m)
+        return SparseRows(idx, (self.val[:, :, None] * g[:, None, :]).reshape(M, k * m), self.n * m)
+
+
+def concat_rows(parts: list):
+    """Stack row blocks of one kind (all dense, or all sparse with the same ``k`` and ``n``)."""
+    if all(isinstance(p, DenseRows) for p in parts):
+        return DenseRows(jnp.concatenate([p.a for p in parts]))
+    if all(isinstance(p, SparseRows) for p in parts):
+        ks, ns = {p.idx.shape[1] for p in parts}, {p.n for p in parts}
+        if len(ks) != 1 or len(ns) != 1:
+            raise ValueError(f"concat_rows: sparse blocks need one k and one n (got k {ks}, n {ns})")
+        return SparseRows(jnp.concatenate([p.idx for p in parts]), jnp.concatenate([p.val for p in parts]), ns.pop())
+    raise TypeError(f"concat_rows: mixed row kinds {[type(p).__name__ for p in parts]}")
+
+
+def combine(a, b, ca, cb):
+    """``ca a + cb b`` for two row sets over the same columns (dense, or sparse with the same ``idx``:
+    a model's feature and directional rows at the same points)."""
+    if isinstance(a, DenseRows) and isinstance(b, DenseRows):
+        return DenseRows(ca * a.a + cb * b.a)
+    if isinstance(a, SparseRows) and isinstance(b, SparseRows):
+        return SparseRows(a.idx, ca * a.val + cb * b.val, a.n)
+    raise TypeError(f"combine: mixed row kinds {type(a).__name__}, {type(b).__name__}")
+
+
+def as_rows(a) -> DenseRows | SparseRows:
+    """``a`` itself if it is rows already, else a dense (M, n) array wrapped as :class:`DenseRows`."""
+    return a if isinstance(a, (DenseRows, SparseRows)) else DenseRows(jnp.asarray(a))

@@ -1,0 +1,146 @@
+"""The local-support basis against brute force, and the sparse rows against dense algebra."""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax.models.bspline import BSplineModel, grid_for
+from hjb_jax.models.rows import DenseRows, SparseRows, concat_rows
+
+
+def _beta3(r):
+    """The centred cubic B-spline, written from its textbook piecewise form (independent of _cubic)."""
+    a = np.abs(r)
+    return np.where(a < 1, 2 / 3 - a**2 + a**3 / 2, np.where(a < 2, (2 - a) ** 3 / 6, 0.0))
+
+
+def _brute(model: BSplineModel, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """sum_j prod_k beta3((x_k - c_jk) / h) w_j over every node j (float64 NumPy)."""
+    lo, h = np.asarray(model.lo, np.float64), float(model.spacing)
+    nodes = np.stack(np.meshgrid(*[lo[k] + h * np.arange(s) for k, s in enumerate(model.shape)], indexing="ij"),
+                     -1).reshape(-1, model.d)
+    B = np.prod(_beta3((x[:, None, :] - nodes[None]) / h), -1)  # (N, n)
+    return B @ w
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_basis_matches_brute_force_and_sums_to_one(d):
+    m = BSplineModel.on_disc(2.0, 0.5, d=d)
+    rng = np.random.default_rng(d)
+    x = rng.uniform(-2.0, 2.0, (200, d))
+    w = rng.normal(size=m.n_basis)
+    mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=w, w_u=np.stack([w, -2 * w], 1))
+    V = np.asarray(mw.value(jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(V, _brute(m, x, w), atol=2e-5 * np.max(np.abs(V)))
+    U = np.asarray(mw.policy(jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(U[:, 1], -2 * _brute(m, x, w), atol=4e-5 * np.max(np.abs(U)))
+    ones = BSplineModel(m.lo, m.spacing, m.shape, w_v=np.ones(m.n_basis))
+    np.testing.assert_allclose(np.asarray(ones.value(jnp.asarray(x, jnp.float32))), 1.0, atol=1e-5)
+    idx, B = m.local_features(jnp.asarray(x, jnp.float32))
+    assert idx.shape == (200, 4**d) and B.shape == (200, 4**d)
+    assert all(len(set(r)) == 4**d for r in np.asarray(idx).tolist())  # distinct columns per row
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_gradient_is_exact_derivative(d):
+    m = BSplineModel.on_disc(2.0, 0.4, d=d)
+    rng = np.random.default_rng(10 + d)
+    mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=rng.normal(size=m.n_basis))
+    x = rng.uniform(-1.9, 1.9, (64, d))
+    with jax.enable_x64(True):
+        m64 = jax.tree.map(lambda a: a.astype(jnp.float64) if isinstance(a, jax.Array) and a.dtype == jnp.float32
+                           else a, mw)
+        xs = jnp.asarray(x, jnp.float64)
+        g = np.asarray(m64.grad_value(xs))
+        g_auto = np.asarray(jax.vmap(jax.grad(m64.value1))(xs))
+        eps = 1e-6
+        fd = np.stack([(np.asarray(m64.value(xs + eps * e)) - np.asarray(m64.value(xs - eps * e))) / (2 * eps)
+                       for e in np.eye(d)], -1)
+        v = rng.normal(size=(64, d))
+        _, dB = m64.local_directional(xs, jnp.asarray(v))
+        idx, _ = m64.local_features(xs)
+        dirn = np.sum(np.asarray(dB) * np.asarray(m64.w_v)[np.asarray(idx)], -1)
+    np.testing.assert_allclose(g, g_auto, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(dirn, np.sum(g * v, -1), rtol=1e-9, atol=1e-9)
+
+
+def test_sparse_rows_products_equal_dense():
+    rng = np.random.default_rng(0)
+    n, M, k = 30, 50, 4
+    idx = np.stack([rng.choice(n, k, replace=False) for _ in range(M)])
+    val = rng.normal(size=(M, k))
+    with jax.enable_x64(True):
+        S = SparseRows(jnp.asarray(idx), jnp.asarray(val), n)
+        A = np.asarray(S.dense())
+        D = DenseRows(jnp.asarray(A))
+        z, y, w = rng.normal(size=n), rng.normal(size=M), rng.uniform(0.1, 2.0, M)
+        for rows in (S, D):
+            np.testing.assert_allclose(np.asarray(rows.matvec(jnp.asarray(z))), A @ z, rtol=1e-12)
+            np.testing.assert_allclose(np.asarray(rows.rmatvec(jnp.asarray(y))), A.T @ y, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(rows.gram(jnp.asarray(w))), A.T @ np.diag(w) @ A, rtol=1e-12,
+                                       atol=1e-12)
+            np.testing.assert_allclose(np.asarray(rows.norms()), np.linalg.norm(A, axis=1), rtol=1e-12)
+        both = concat_rows([S, S.scale(jnp.asarray(2 * np.ones(M)))])
+        np.testing.assert_allclose(np.asarray(both.dense()), np.concatenate([A, 2 * A]), rtol=1e-12)
+    with pytest.raises(TypeError, match="mixed"):
+        concat_rows([S, D])
+
+
+def test_grid_covers_the_cube():
+    lo, shape = grid_for(5.5, 0.5)
+    m = BSplineModel(lo, 0.5, shape)
+    corners = jnp.asarray(list(itertools.product([-5.5, 5.5], repeat=2)), jnp.float32)
+    idx, B = m.local_features(corners)
+    assert int(jnp.min(idx)) >= 0 and int(jnp.max(idx)) < m.n_basis
+    np.testing.assert_allclose(np.asarray(jnp.sum(B, -1)), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="spacing"):
+        grid_for(5.5, 0.0)
+
+
+class _DenseBSpline(BSplineModel):
+    """The same basis, but every row handed to the solvers as a dense matrix."""
+
+    def critic_rows(self, x):
+        return DenseRows(super().critic_rows(x).dense())
+
+    def critic_directional_rows(self, x, v):
+        return DenseRows(super().critic_directional_rows(x, v).dense())
+
+    def actor_rows(self, x):
+        return DenseRows(super().actor_rows(x).dense())
+
+
+def test_sparse_subsolution_fit_equals_the_dense_solve():
+    """The maximal-subsolution QP and the LM actor on sparse rows give the dense solve's answer to 1e-6."""
+    from hjb_jax import config as C
+    from hjb_jax.element import env as envlib
+    from hjb_jax.learn.rules import SubsolutionSettings, Task
+    from hjb_jax.learn.subsolution import subsolution_fit
+
+    cfg = C.TrainConfig()
+    cfg.env.domain_radius, cfg.env.eval_radius = 4.0, 3.5
+    cfg.element.width, cfg.element.height = 2.0, 1.0
+    env = C.build_env(C.validate(cfg))
+    tr = envlib.flatten(envlib.rollout_explore(env, jax.random.PRNGKey(0), 60, 40))
+    task = Task(env.cost, jnp.float32(0.1))
+    sparse = BSplineModel.on_disc(4.0, 0.8, smoothness=1.0)
+    dense = _DenseBSpline(sparse.lo, sparse.spacing, sparse.shape, smoothness=1.0)
+    s = SubsolutionSettings(n_positivity=300, max_contacts=300)
+    f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
+    with jax.enable_x64(True):  # the actor's LM runs in the model's dtype: compare in float64
+        tr64, task64 = jax.tree.map(f64, (tr, task))
+        fit = jax.jit(lambda m: subsolution_fit(m, tr64, task64, s))
+        ms, info_s = fit(jax.tree.map(f64, sparse))
+        md, info_d = fit(jax.tree.map(f64, dense))
+    assert float(info_s["qp_converged"]) == 1.0 and float(info_d["qp_converged"]) == 1.0
+    scale_v = float(jnp.max(jnp.abs(md.w_v)))
+    np.testing.assert_allclose(np.asarray(ms.w_v), np.asarray(md.w_v), atol=1e-6 * scale_v)
+    np.testing.assert_allclose(np.asarray(ms.w_u), np.asarray(md.w_u), atol=1e-5 * float(jnp.max(jnp.abs(md.w_u))))
+    assert scale_v > 0.1  # a real solve, not two zero vectors
