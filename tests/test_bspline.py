@@ -93,6 +93,21 @@ def test_sparse_rows_products_equal_dense():
         concat_rows([S, D])
 
 
+def test_stencil_gram_equals_the_scatter_gram():
+    """Rows of a B-spline carry their stencil: the per-cell Gram sum equals the plain scatter."""
+    m = BSplineModel.on_disc(2.0, 0.5)
+    x = jnp.asarray(np.random.default_rng(4).uniform(-2.0, 2.0, (300, 2)), jnp.float32)
+    with jax.enable_x64(True):
+        rows = m.critic_rows(x)
+        rows = SparseRows(rows.idx, rows.val.astype(jnp.float64), rows.n, rows.stencil)
+        plain = SparseRows(rows.idx, rows.val, rows.n)
+        w = jnp.asarray(np.random.default_rng(5).uniform(0.1, 3.0, 300))
+        np.testing.assert_allclose(np.asarray(rows.gram(w)), np.asarray(plain.gram(w)), rtol=1e-12, atol=1e-14)
+        g = jnp.asarray(np.random.default_rng(6).normal(size=(300, 2)))
+        o, op = rows.outer(g), plain.outer(g)
+        np.testing.assert_allclose(np.asarray(o.gram(w)), np.asarray(op.gram(w)), rtol=1e-12, atol=1e-14)
+
+
 def test_grid_covers_the_cube():
     lo, shape = grid_for(5.5, 0.5)
     m = BSplineModel(lo, 0.5, shape)

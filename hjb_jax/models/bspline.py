@@ -163,13 +163,19 @@ class BSplineModel(LinearHeads):
         return eqx.tree_at(lambda m: (m.lo, m.spacing), spec, (False, False))
 
     # --- LinearHeads: sparse rows
+    @property
+    def stencil(self) -> tuple[int, ...]:
+        """Column offsets of the 4^d nodes of a cell from its first node (C order)."""
+        strides = [int(np.prod(self.shape[k + 1:])) for k in range(self.d)]
+        return tuple(int(np.dot(o, strides)) for o in itertools.product(range(4), repeat=self.d))
+
     def critic_rows(self, x):
         idx, B = self.local_features(x)
-        return SparseRows(idx, B, self.n_basis)
+        return SparseRows(idx, B, self.n_basis, self.stencil)
 
     def critic_directional_rows(self, x, v):
         idx, dB = self.local_directional(x, v)
-        return SparseRows(idx, dB, self.n_basis)
+        return SparseRows(idx, dB, self.n_basis, self.stencil)
 
     def actor_rows(self, x):
         return self.critic_rows(x)
