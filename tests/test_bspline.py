@@ -159,3 +159,28 @@ def test_sparse_subsolution_fit_equals_the_dense_solve():
     np.testing.assert_allclose(np.asarray(ms.w_v), np.asarray(md.w_v), atol=1e-6 * scale_v)
     np.testing.assert_allclose(np.asarray(ms.w_u), np.asarray(md.w_u), atol=1e-5 * float(jnp.max(jnp.abs(md.w_u))))
     assert scale_v > 0.1  # a real solve, not two zero vectors
+
+
+def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
+    """model=bspline end to end, CI-sized (knot spacing 0.5, 40,000 transitions): measured V rel.
+    RMSE 0.041, cosine 0.990 on the static rectangle (seed 0); bar 0.06 / 0.98. The primitive
+    saved by the run, loaded again, reproduces the run's own errors against the reference."""
+    from hjb_jax import load_primitive
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "trainer.n_envs=800", "progress=false",
+                           "figures=false"])
+    m = run(cfg, tmp_path, resolved=d)
+    assert m["reference"] == "exact_static" and m["qp_converged"] == 1.0
+    assert m["value_rel_rmse"] <= 0.06, m
+    assert m["policy_cosine"] >= 0.98, m
+    prim = load_primitive(tmp_path)
+    assert isinstance(prim.model, BSplineModel) and prim.model.shape == (25, 25)
+    from hjb_jax.reference.choice import choose_reference
+    from hjb_jax.reference.exact import metrics
+
+    grid, Vr, ur = choose_reference(prim.shape, prim.velocity, prim.cost, prim.discount).on_grid(prim.shape, 5.0)
+    again = metrics(*prim.model.value_policy(grid), Vr, ur)
+    assert float(again["value_rel_rmse"]) == pytest.approx(m["value_rel_rmse"], rel=1e-4)
+    assert float(again["policy_cosine"]) == pytest.approx(m["policy_cosine"], rel=1e-5)

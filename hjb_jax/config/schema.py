@@ -60,7 +60,7 @@ class EnvConfig:
 class ModelConfig:
     type: str = "gp"  # gp | bspline | mlp (ppo: the PPO baselines' export)
     spacing: float = 0.5  # GP base-point grid spacing
-    knot_spacing: float = 0.4  # bspline: node spacing of the cubic B-spline grid over the training disc
+    knot_spacing: float = 0.3  # bspline: node spacing of the cubic B-spline grid over the training disc
     smoothness: float = 0.0  # bspline: weight of the second-difference penalty, relative to the ridge
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
     lengthscale: float = 0.75

@@ -1,4 +1,10 @@
-# The cubic B-spline critic + actor (hjb_jax.models.bspline): local support, sparse QP rows.
-# Same default trainer as the GP (trainer.rule=maximal_subsolution); model.knot_spacing and
-# model.smoothness keep ModelConfig's defaults.
-type: bspline
+# @package _global_
+# The cubic B-spline critic + actor (hjb_jax.models.bspline): local support, sparse QP rows
+# (opt-in; the dense GP stays the default). Its default trainer is trainer/bspline.yaml: the
+# same maximal-subsolution rule with 5x the GP's data, which the sparse solve can afford and
+# the finer basis needs. A command-line trainer=... wins.
+defaults:
+  - override /trainer: bspline
+
+model:
+  type: bspline   # model.knot_spacing (0.3) and model.smoothness: ModelConfig's defaults
