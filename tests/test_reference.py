@@ -299,3 +299,19 @@ def test_references_jit_without_recompiling():
     semi_j(CAR, _f32([0.3, 0.1]), _f32(0.9), _f32(0.05), X)
     semi_j(CAR, _f32([0.0, 0.0]), _f32(0.5), _f32(0.0), X)
     assert semi_j._cache_size() <= n_before + 1
+
+
+def test_near_metrics_by_hand():
+    """Band RMSE over 0 < d <= 1 only, and the level-set gap from the misclassified points."""
+    from hjb_jax.reference.exact import near_metrics
+
+    V = jnp.array([0.25, 0.35, 0.9, 5.0])
+    V_ref = jnp.array([0.2, 0.28, 1.0, 9.0])  # the second point sits on the wrong side of 0.3
+    u_ref = jnp.array([[0.0, 1.0], [0.5, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    dist = jnp.array([0.2, 0.3, 0.9, 3.0])  # the last point is outside the band
+    m = near_metrics(V, V_ref, u_ref, dist, band=1.0, level=0.3)
+    assert float(m["band_value_rmse"]) == pytest.approx(np.sqrt((0.05**2 + 0.07**2 + 0.1**2) / 3), rel=1e-5)
+    assert float(m["level_set_gap"]) == pytest.approx(0.02 / 0.5, rel=1e-5)
+    assert int(m["band_points"]) == 3
+    exact = near_metrics(V_ref, V_ref, u_ref, dist)
+    assert float(exact["band_value_rmse"]) == 0.0 and float(exact["level_set_gap"]) == 0.0

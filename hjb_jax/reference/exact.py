@@ -397,3 +397,31 @@ def metrics(
         "policy_cosine": jnp.sum(jnp.where(keep, cos, 0.0)) / count,
         "policy_rel_error": jnp.sum(jnp.where(keep, err, 0.0)) / count,
     }
+
+
+def near_metrics(
+    V: Float[ArrayLike, " N"],
+    V_ref: Float[ArrayLike, " N"],
+    u_ref: Float[ArrayLike, "N 2"],
+    dist: Float[ArrayLike, " N"],
+    band: float = 1.0,
+    level: float = 0.3,
+) -> dict[str, Array]:
+    """Errors where safety is decided: within ``band`` of the element, and at the level set ``V = level``.
+
+    - ``band_value_rmse``: the absolute RMS error of ``V`` over the points with ``0 < d <= band``.
+    - ``level_set_gap``: how far the learned level set ``{V = level}`` strays from the exact one,
+      as the largest first-order distance ``|V_ref - level| / |grad V_ref|`` (``|grad V_ref| =
+      |u_ref|`` for the standard cost, Eq. (10)) over the points that the two put on opposite
+      sides of the level. 0 when no point of the grid is misclassified; the grid's spacing bounds
+      how thin a missed sliver can be.
+
+    Args: V, V_ref (N,), u_ref (N, 2), dist (N,) the distance to the element. Jittable.
+    """
+    V, V_ref, u_ref, dist = _f(V), _f(V_ref), _f(u_ref), _f(dist)
+    inb = (dist > 0) & (dist <= band)
+    nb = jnp.maximum(jnp.sum(inb), 1)
+    rmse = jnp.sqrt(jnp.sum(jnp.where(inb, (V - V_ref) ** 2, 0.0)) / nb)
+    wrong = (V > level) != (V_ref > level)
+    gap = jnp.where(wrong, jnp.abs(V_ref - level) / jnp.maximum(_norm(u_ref), 1e-6), 0.0)
+    return {"band_value_rmse": rmse, "level_set_gap": jnp.max(gap, initial=0.0), "band_points": jnp.sum(inb)}

@@ -24,6 +24,7 @@ from hjb_jax.learn.train import TrainingDiverged, init_state, resolve_batch_meth
 from hjb_jax.primitive.core import Primitive, save_primitive
 from hjb_jax.reference.choice import Reference
 from hjb_jax.reference.exact import metrics as reference_metrics
+from hjb_jax.reference.exact import near_metrics
 from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_state
 
 
@@ -41,10 +42,11 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
     out: dict = {}
     if reference is not None:
         grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
-        m = _grid_metrics(prim.model, grid, Vr, ur)
+        m = _grid_metrics(prim.model, grid, Vr, ur, prim.shape.distance(grid))
         out.update({k: float(v) for k, v in m.items()})
         out["reference"] = reference.name
         out["eval_points"] = int(grid.shape[0])
+        out["band_points"] = int(out["band_points"])
     else:
         out["reference"] = "none"
     out["hjb_residual"] = float(_held_out_residual(prim.model, env_params, key, prim.cost, prim.discount))
@@ -53,10 +55,12 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
 
 # One compiled program each (run eagerly, the evaluation compiled ~150 small programs: 9 s of a 37 s run).
 @eqx.filter_jit
-def _grid_metrics(model, grid, Vr, ur):
+def _grid_metrics(model, grid, Vr, ur, dist):
     V, u = model.value_policy(grid)
     out = dict(reference_metrics(V, u, Vr, ur))
+    out.update(near_metrics(V, Vr, ur, dist))
     out["value_min"] = jnp.min(V)
+    out["value_max_deficit"] = jnp.max(Vr - V) / jnp.max(Vr)  # the largest undershoot, relative to max V
     return out
 
 
