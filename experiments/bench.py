@@ -57,7 +57,7 @@ def _has_sb3() -> bool:
 
 
 def scripts(quick: bool) -> dict[str, list[str]]:
-    learners = "gp,paper,mlp,ppo" + (",sb3" if _has_sb3() else "")
+    learners = "gp,bspline,paper,mlp,ppo" + (",sb3" if _has_sb3() else "")
     q = quick
     return {
         "learners": ["bench_learners.py", "--learners", learners, "--repeats", "1" if q else "5",
@@ -88,7 +88,8 @@ def table(m: dict, seconds: dict) -> str:
     if lr:
         res = {r["learner"]: r for r in lr["results"]}
         gp = res.get("gp")
-        names = {"gp": "HJB-GP default", "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP (default trainer)",
+        names = {"gp": "HJB-GP default", "bspline": "HJB-B-spline (model=bspline, sparse rows)",
+                 "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP (default trainer)",
                  "ppo": "brax PPO", "sb3": "SB3 PPO"}
 
         def t(r):
@@ -108,7 +109,8 @@ def table(m: dict, seconds: dict) -> str:
             ratio = ((f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
                       else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x") if ok else "n/a")
             ratio += " (cos 0.95)"
-            goal = {"ppo": "HJB-GP >= 10x faster", "sb3": "HJB-GP >= 100x faster"}.get(k, "")
+            goal = {"ppo": "HJB-GP >= 10x faster", "sb3": "HJB-GP >= 100x faster",
+                    "bspline": "<= 0.2x (5x faster than the GP, issue 14)"}.get(k, "")
             L.append(f"| learner time to quality, {names[k]} vs HJB-GP | "
                      f"{gp['cos_seconds']:.1f} s | {t(r)} | {ratio} | {goal} |")
     env = _load("env")

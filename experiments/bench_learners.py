@@ -17,6 +17,8 @@ Learners:
   point on the curve, so its time is the whole training run). Its budget is the
   smallest of 10k, 20k and 40k transitions whose seed-0 run reaches each target
   (cosine alone; both), and the repeats run at that budget;
+- ``bspline``: HJB with the cubic B-spline critic (``model=bspline``, sparse QP rows),
+  one-shot like ``gp``; its budgets are 40k, 100k and 200k transitions (its default);
 - ``paper``: HJB-GP with the paper's protocol (Adam on Eq. (6));
 - ``mlp``: HJB-MLP, its default trainer at its default budget;
 - ``ppo``: brax PPO (``trainer=ppo``) through the brax face of the element env;
@@ -45,8 +47,8 @@ def _cfg(learner: str, seed: int):
     from hjb_jax import config as C
     from hjb_jax.cli.train import train_config
 
-    over = {"gp": [], "paper": ["trainer=paper"], "mlp": ["model=mlp"], "ppo": ["trainer=ppo"],
-            "sb3": ["trainer=sb3_ppo"]}[learner]
+    over = {"gp": [], "bspline": ["model=bspline"], "paper": ["trainer=paper"], "mlp": ["model=mlp"],
+            "ppo": ["trainer=ppo"], "sb3": ["trainer=sb3_ppo"]}[learner]
     cfg, _ = train_config(over + [f"seed={seed}", "discount=0.1", "progress=false", "figures=false"])
     if learner == "ppo":
         cfg.trainer.ppo.num_evals = 25  # the resolution of its trace
@@ -143,15 +145,16 @@ def reached(trace: list[dict], both: bool = True) -> dict | None:
     return None
 
 
-# Budgets (episodes of 50 steps) tried in turn for the one-shot GP trainer: 10k, 20k, 40k transitions.
-BUDGETS = (200, 400, 800)
+# Budgets (episodes of 50 steps) tried in turn for the one-shot trainers: 10k, 20k, 40k transitions for
+# the GP (its default is 40k), 40k, 100k, 200k for the B-spline (its default is 200k).
+BUDGETS = {"gp": (200, 400, 800), "bspline": (800, 2000, 4000)}
 
 
 def one_shot_budgets(learner: str, cap: float) -> dict[str, tuple[int, dict]]:
     """For ``cos`` and ``both``: the smallest budget whose seed-0 run reaches that target
     (else the largest), with that run."""
     found: dict[str, tuple[int, dict]] = {}
-    for n in BUDGETS:
+    for n in BUDGETS[learner]:
         r = run_hjb(learner, 0, cap, n_envs=n)
         p = r["trace"][-1]
         print(f"  {learner} budget {n * 50:,} transitions: rmse {p['rmse']:.3f}, cos {p['cos']:.3f}, "
@@ -199,7 +202,7 @@ def _repeat(runner, learner: str, repeats: int, cap: float, first: dict | None, 
 
 def bench(learner: str, repeats: int, cap: float) -> dict:
     out: dict = {"learner": learner}
-    if learner == "gp":
+    if learner in BUDGETS:
         b = one_shot_budgets(learner, cap)
         for tag, key, what in (("", "hit", "both"), ("cos_", "hit_cos", "cos")):
             n, first = b[what]

@@ -31,9 +31,9 @@ def _brute(model: BSplineModel, x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_basis_matches_brute_force_and_sums_to_one(d):
-    m = BSplineModel.on_disc(2.0, 0.5, d=d)
+    m = BSplineModel.on_disc(1.5, 0.5, d=d)
     rng = np.random.default_rng(d)
-    x = rng.uniform(-2.0, 2.0, (200, d))
+    x = rng.uniform(-1.5, 1.5, (200, d))
     w = rng.normal(size=m.n_basis)
     mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=w, w_u=np.stack([w, -2 * w], 1))
     V = np.asarray(mw.value(jnp.asarray(x, jnp.float32)))
@@ -49,10 +49,10 @@ def test_basis_matches_brute_force_and_sums_to_one(d):
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_gradient_is_exact_derivative(d):
-    m = BSplineModel.on_disc(2.0, 0.4, d=d)
+    m = BSplineModel.on_disc(1.2, 0.4, d=d)
     rng = np.random.default_rng(10 + d)
     mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=rng.normal(size=m.n_basis))
-    x = rng.uniform(-1.9, 1.9, (64, d))
+    x = rng.uniform(-1.15, 1.15, (64, d))
     with jax.enable_x64(True):
         m64 = jax.tree.map(lambda a: a.astype(jnp.float64) if isinstance(a, jax.Array) and a.dtype == jnp.float32
                            else a, mw)
