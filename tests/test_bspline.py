@@ -162,14 +162,14 @@ def test_sparse_subsolution_fit_equals_the_dense_solve():
 
 
 def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
-    """model=bspline end to end, CI-sized (knot spacing 0.5, 40,000 transitions): measured V rel.
-    RMSE 0.041, cosine 0.990 on the static rectangle (seed 0); bar 0.06 / 0.98. The primitive
+    """model=bspline end to end, CI-sized (knot spacing 0.5, the GP's trainer: 40,000 transitions):
+    measured V rel. RMSE 0.041, cosine 0.990 on the static rectangle (seed 0); bar 0.06 / 0.98. The primitive
     saved by the run, loaded again, reproduces the run's own errors against the reference."""
     from hjb_jax import load_primitive
     from hjb_jax.cli.train import train_config
     from hjb_jax.runs.pipeline import run
 
-    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "trainer.n_envs=800", "progress=false",
+    cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "progress=false",
                            "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "exact_static" and m["qp_converged"] == 1.0
@@ -184,3 +184,15 @@ def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
     again = metrics(*prim.model.value_policy(grid), Vr, ur)
     assert float(again["value_rel_rmse"]) == pytest.approx(m["value_rel_rmse"], rel=1e-4)
     assert float(again["policy_cosine"]) == pytest.approx(m["policy_cosine"], rel=1e-5)
+
+
+def test_thin_data_is_warned_and_recorded(tmp_path):
+    """Too few transitions for a fine basis: the run warns, naming the count, and metrics.json records it."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.25", "trainer.n_envs=20", "trainer.n_steps=20",
+                           "progress=false", "figures=false", "reference=none"])
+    with pytest.warns(UserWarning, match="basis functions are touched by fewer than 10 visited states"):
+        m = run(cfg, tmp_path, resolved=d)
+    assert m["thin_basis"] > 0.05 * m["touched_basis"] > 0

@@ -21,6 +21,8 @@ from hjb_jax.learn.ipm import solve_qp
 from hjb_jax.models.base import LinearHeads
 from hjb_jax.models.rows import DenseRows, combine, concat_rows
 
+THIN_ROWS = 10  # fewer visited states than this in a basis function's support: reported as thin
+
 
 def _unit_rows(A, b):
     n = A.norms()
@@ -133,10 +135,15 @@ def subsolution_fit(model: LinearHeads, tr, task, s):
     Returns ``(model, info)``: the model with both heads replaced, and the QP diagnostics.
     """
     mu_v, res = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts)
+    counts = model.critic_rows(tr.x).column_counts()  # visited states per basis function
     model = model.with_heads(critic_head=mu_v)
     mu_u, r_rms = actor_lm(model, tr, task, s.actor_iters)
     model = model.with_heads(actor_head=mu_u)
     info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
             "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),
-            "qp_iterations": res.iterations}
+            "qp_iterations": res.iterations,
+            # basis functions that the data touch, but fewer than THIN_ROWS times: the maximising
+            # objective lifts V there (a local basis; a dense one touches every function everywhere)
+            "thin_basis": jnp.sum((counts > 0) & (counts < THIN_ROWS)).astype(jnp.float32),
+            "touched_basis": jnp.sum(counts > 0).astype(jnp.float32)}
     return model, info

@@ -53,6 +53,10 @@ class DenseRows(eqx.Module):
     def dense(self) -> Float[Array, "M n"]:
         return self.a
 
+    def column_counts(self) -> Int[Array, " n"]:
+        """How many rows touch each column (a non-zero entry)."""
+        return jnp.sum(self.a != 0, axis=0)
+
     def take(self, i: Int[Array, " K"]) -> DenseRows:
         """Rows ``i`` (an index array or slice)."""
         return DenseRows(self.a[i])
@@ -118,6 +122,9 @@ class SparseRows(eqx.Module):
         """The (M, n) matrix (for tests and small problems)."""
         rows = jnp.arange(self.m)[:, None]
         return jnp.zeros((self.m, self.n), self.val.dtype).at[rows, self.idx].add(self.val)
+
+    def column_counts(self) -> Int[Array, " n"]:
+        return jnp.zeros(self.n, jnp.int32).at[self.idx].add((self.val != 0).astype(jnp.int32))
 
     def take(self, i: Int[Array, " K"]) -> SparseRows:
         return SparseRows(self.idx[i], self.val[i], self.n, self.stencil)

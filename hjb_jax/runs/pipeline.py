@@ -201,9 +201,18 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
                     "trainer": cfg.trainer.name})
-    for k in ("qp_converged", "qp_gap", "qp_dual"):
+    for k in ("qp_converged", "qp_gap", "qp_dual", "thin_basis", "touched_basis"):
         if k in hist:
             metrics[k] = float(hist[k][-1])
+    # A few thin functions sit on the rim of the training disc, where most of their support lies
+    # outside it (measured: 30 of 1,600 at knot spacing 0.3 with 200,000 transitions); more than 5%
+    # means the data do not cover the basis.
+    if metrics.get("thin_basis", 0.0) > 0.05 * metrics.get("touched_basis", float("inf")):
+        import warnings
+
+        warnings.warn(f"{int(metrics['thin_basis'])} of {int(metrics['touched_basis'])} basis functions are touched "
+                      "by fewer than 10 visited states: the maximal subsolution lifts V there (more transitions, "
+                      "or a coarser model.knot_spacing)", stacklevel=3)
     if metrics.get("qp_converged", 1.0) < 1.0:
         import warnings
 
