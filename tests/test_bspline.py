@@ -191,8 +191,9 @@ def test_thin_data_is_warned_and_recorded(tmp_path):
     from hjb_jax.cli.train import train_config
     from hjb_jax.runs.pipeline import run
 
-    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.25", "trainer.n_envs=20", "trainer.n_steps=20",
-                           "progress=false", "figures=false", "reference=none"])
+    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "trainer.n_envs=20", "trainer.n_steps=20",
+                           "trainer.subsolution.qp_iters=5", "trainer.subsolution.actor_iters=1", "progress=false",
+                           "figures=false", "reference=none"])
     with pytest.warns(UserWarning, match="basis functions are touched by fewer than 10 visited states"):
         m = run(cfg, tmp_path, resolved=d)
     assert m["thin_basis"] > 0.05 * m["touched_basis"] > 0
