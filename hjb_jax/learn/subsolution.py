@@ -46,16 +46,17 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
     the static rectangle: not converged, V rel. RMSE 0.6 instead of 0.03).
 
     Returns:
-        ``(mu_v (n,) in the model's dtype, IPMResult)``.
+        ``(mu_v (n,) in the model's dtype, IPMResult, counts (n,))``: ``counts`` is how many visited
+        states each basis function's feature row touches (the thin-data check).
     """
     out_dtype = model.critic_weights().dtype
     with jax.enable_x64(True):
         f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
         model64, tr64 = jax.tree.map(f64, (model, tr))
         task64 = jax.tree.map(f64, task)
-        z, res = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
+        z, res, counts = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
                               whiten=model.qp_whiten)
-    return z.astype(out_dtype), res
+    return z.astype(out_dtype), res, counts
 
 
 def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten):
@@ -91,7 +92,7 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
     A, b = _unit_rows(A, b)
     res = solve_qp(P, -w, A, b, iters=iters)
     z = T @ res.z if whiten else res.z
-    return z, res
+    return z, res, J.column_counts()
 
 
 def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
@@ -134,8 +135,8 @@ def subsolution_fit(model: LinearHeads, tr, task, s):
 
     Returns ``(model, info)``: the model with both heads replaced, and the QP diagnostics.
     """
-    mu_v, res = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts)
-    counts = model.critic_rows(tr.x).column_counts()  # visited states per basis function
+    # counts: visited states per basis function, from the QP's own feature rows
+    mu_v, res, counts = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts)
     model = model.with_heads(critic_head=mu_v)
     mu_u, r_rms = actor_lm(model, tr, task, s.actor_iters)
     model = model.with_heads(actor_head=mu_u)
