@@ -131,6 +131,18 @@ class _DenseBSpline(BSplineModel):
     def actor_rows(self, x):
         return DenseRows(super().actor_rows(x).dense())
 
+    def qp_penalty(self, scale):
+        """The P-spline penalty written densely from Kronecker products (independent of the
+        block-tridiagonal scatter): ``scale (I + smoothness sum_k D_k^T D_k)``."""
+        P = np.eye(self.n_basis)
+        for k, s in enumerate(self.shape):
+            D = np.diff(np.eye(s), 2, axis=0)
+            L = np.ones((1, 1))
+            for j, t in enumerate(self.shape):
+                L = np.kron(L, D.T @ D if j == k else np.eye(t))
+            P = P + self.smoothness * L
+        return scale * jnp.asarray(P, self.w_v.dtype)
+
 
 def test_sparse_subsolution_fit_equals_the_dense_solve():
     """The maximal-subsolution QP and the LM actor on sparse rows give the dense solve's answer to 1e-6."""

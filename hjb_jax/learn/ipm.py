@@ -25,7 +25,30 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.rows import as_rows
+
+
+def spd_solver(H):
+    """``rhs -> H^{-1} rhs`` for a dense SPD array or a :class:`BlockTridiag` (one Cholesky)."""
+    if isinstance(H, BlockTridiag):
+        return H.cholesky().solve
+    L = jnp.linalg.cholesky(H)
+    return lambda rhs: jax.scipy.linalg.cho_solve((L, True), rhs)
+
+
+def gram_like(A, w, like):
+    """``A^T diag(w) A`` in the storage of ``like`` (dense, or block tridiagonal with its blocks)."""
+    return A.gram_banded(w, like.b) if isinstance(like, BlockTridiag) else A.gram(w)
+
+
+def add_identity(H, c):
+    """``H + c I`` for a dense array or a :class:`BlockTridiag`."""
+    return H.add_identity(c) if isinstance(H, BlockTridiag) else H + c * jnp.eye(H.shape[0], dtype=H.dtype)
+
+
+def trace(H):
+    return H.trace() if isinstance(H, BlockTridiag) else jnp.trace(H)
 
 
 class IPMResult(NamedTuple):
@@ -62,7 +85,9 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
-        P: (n, n) SPD Hessian.  c: (n,) linear term.
+        P: (n, n) SPD Hessian, dense or a :class:`~hjb_jax.models.banded.BlockTridiag`
+            (then the Newton matrix is formed and factored in that storage: the rows must be
+            ``SparseRows`` on a grid stencil no wider than its blocks).  c: (n,) linear term.
         A: (M, n) constraint rows: an array, or a ``DenseRows`` / ``SparseRows``
             (``hjb_jax.models.rows``; the products then cost what the rows cost). Scale
             them to unit norm for conditioning.
@@ -82,19 +107,18 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
     z = jnp.zeros(n, dt)
     s = jnp.maximum(b - A.matvec(z), 1.0)
     y = jnp.ones(M, dt)
-    eye = jnp.eye(n, dtype=dt)
 
     def newton(z, s, y, rc):
         rd = P @ z + c + A.rmatvec(y)
         rp = A.matvec(z) + s - b
         w = y / s
-        H = P + A.gram(w)
-        H = H + reg * (jnp.trace(H) / n) * eye
-        L = jnp.linalg.cholesky(H)
+        H = P + gram_like(A, w, P)
+        H = add_identity(H, reg * trace(H) / n)
+        solve_H = spd_solver(H)
 
         def solve(rc):
             rhs = -rd - A.rmatvec(w * rp - rc / s)
-            dz = jax.scipy.linalg.cho_solve((L, True), rhs)
+            dz = solve_H(rhs)
             ds = -rp - A.matvec(dz)
             dy = -(rc + y * ds) / s
             return dz, ds, dy

@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from hjb_jax.learn.ipm import solve_qp
+from hjb_jax.learn.ipm import add_identity, solve_qp, spd_solver, trace
 from hjb_jax.models.base import LinearHeads
 from hjb_jax.models.rows import DenseRows, combine, concat_rows
 
@@ -110,6 +110,7 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
     a_critic = tr.cost + gV - task.discount * V
     J = model.actor_rows(tr.x)
     n = model.actor_weights().shape[0]
+    banded = J.band is not None
 
     def resid(mu_u):
         us = J.matmat(mu_u)
@@ -120,9 +121,10 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
         r, us = resid(mu_u)
         g = (us - tr.u) @ R.T  # dr/du*, (N, 2)
         Jr = J.outer(g)  # rows of dr/d mu_u, over the 2n entries of mu_u
-        H = Jr.gram(jnp.ones_like(r))
-        lam = damping * jnp.trace(H) / (2 * n)
-        step = jnp.linalg.solve(H + lam * jnp.eye(2 * n, dtype=H.dtype), Jr.rmatvec(r))
+        # A local basis on a grid: the Gauss-Newton matrix is block tridiagonal (O(n b^2), not (2n)^3)
+        H = Jr.gram_banded(jnp.ones_like(r)) if banded else Jr.gram(jnp.ones_like(r))
+        lam = damping * trace(H) / (2 * n)
+        step = spd_solver(add_identity(H, lam))(Jr.rmatvec(r))
         return mu_u - step.reshape(n, 2)
 
     mu_u = jax.lax.fori_loop(0, iters, body, model.actor_weights())

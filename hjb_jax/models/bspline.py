@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.base import LinearHeads, ValueModel
 from hjb_jax.models.rows import SparseRows
 
@@ -180,21 +181,30 @@ class BSplineModel(LinearHeads):
     def actor_rows(self, x):
         return self.critic_rows(x)
 
-    def qp_penalty(self, scale):
+    def qp_penalty(self, scale) -> BlockTridiag:
         """``scale (I + smoothness sum_k D_k^T D_k)``, ``D_k`` the second differences of the weight
-        grid along axis ``k`` (a P-spline penalty): it damps the weights that few rows constrain."""
+        grid along axis ``k`` (a P-spline penalty): it damps the weights that few rows constrain.
+        Block tridiagonal in the blocks of the critic rows' Gram matrix (``band``), so the QP's
+        Newton matrix is formed and factored in ``O(n band^2)``."""
         n = self.n_basis
-        P = np.eye(n)
+        dt = self.w_v.dtype
+        P = BlockTridiag.zeros(n, self.band, dt).add_identity(1.0)
         if self.smoothness > 0:
-            for k, s in enumerate(self.shape):
-                D = np.diff(np.eye(s), 2, axis=0)  # (s - 2, s)
-                ops = [np.eye(t) for t in self.shape]
-                ops[k] = D.T @ D
-                L = ops[0]
-                for o in ops[1:]:
-                    L = np.kron(L, o)
-                P = P + self.smoothness * L
-        return scale * jnp.asarray(P, self.w_v.dtype)
+            nodes = np.arange(n).reshape(self.shape)
+            rows = []
+            for k in range(self.d):
+                a = np.moveaxis(nodes, k, -1)
+                rows.append(np.stack([a[..., :-2], a[..., 1:-1], a[..., 2:]], -1).reshape(-1, 3))
+            rows = np.concatenate(rows)
+            c = np.asarray([1.0, -2.0, 1.0])
+            vals = np.broadcast_to(self.smoothness * np.outer(c, c), (rows.shape[0], 3, 3))
+            P = P + BlockTridiag.scatter(n, self.band, jnp.asarray(rows), jnp.asarray(vals, dt))
+        return P.scale(scale)
+
+    @property
+    def band(self) -> int:
+        """Width of the stencil: the Gram matrix of the rows is zero beyond it (``SparseRows.band``)."""
+        return max(self.stencil)
 
     def critic_features(self, x):
         return self.critic_rows(x).dense()

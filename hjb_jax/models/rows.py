@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from hjb_jax.models.banded import BlockTridiag
+
 
 class DenseRows(eqx.Module):
     """Rows as a dense (M, n) matrix."""
@@ -38,6 +40,8 @@ class DenseRows(eqx.Module):
         # ``y @ A``, not ``A.T @ y``: XLA's CPU backend runs the latter as a strided GEMV about
         # 9x slower (measured at M = 44,000, n = 529, float64).
         return y @ self.a
+
+    band = None  # no band structure: the Gram matrix is dense
 
     def gram(self, w: Float[Array, " M"]) -> Float[Array, "n n"]:
         """``A^T diag(w) A``: (n, n)."""
@@ -101,16 +105,39 @@ class SparseRows(eqx.Module):
 
     def gram(self, w: Float[Array, " M"]) -> Float[Array, "n n"]:
         """``A^T diag(w) A`` as a dense (n, n) matrix, assembled from the M k^2 products."""
-        blocks = (w[:, None, None] * self.val[:, :, None]) * self.val[:, None, :]
         H = jnp.zeros((self.n, self.n), self.val.dtype)
         if self.stencil is None:
+            blocks = (w[:, None, None] * self.val[:, :, None]) * self.val[:, None, :]
             return H.at[self.idx[:, :, None], self.idx[:, None, :]].add(blocks)
+        cols, cell = self._cell_gram(w)
+        return H.at[cols[:, :, None], cols[:, None, :]].add(cell, mode="drop")  # empty cells past the end drop
+
+    @property
+    def band(self) -> int | None:
+        """Width of the stencil (``max - min`` column offset): the Gram matrix is zero beyond it.
+        ``None`` without a stencil."""
+        return None if self.stencil is None else max(max(self.stencil) - min(self.stencil), 1)
+
+    def _cell_gram(self, w):
+        """Per-cell sums of the rows' ``k x k`` products: ``(cols (n, k), blocks (n, k, k))``."""
         k = len(self.stencil)
         o = jnp.asarray(self.stencil, self.idx.dtype)
+        blocks = (w[:, None, None] * self.val[:, :, None]) * self.val[:, None, :]
         base = self.idx[:, 0] - o[0]  # rows of one cell share a base: sum them first
         cell = jax.ops.segment_sum(blocks.reshape(-1, k * k), base, num_segments=self.n).reshape(self.n, k, k)
         cols = jnp.arange(self.n, dtype=self.idx.dtype)[:, None] + o[None]
-        return H.at[cols[:, :, None], cols[:, None, :]].add(cell, mode="drop")  # empty cells past the end drop
+        return cols, cell
+
+    def gram_banded(self, w: Float[Array, " M"], b: int | None = None) -> BlockTridiag:
+        """``A^T diag(w) A`` as a :class:`~hjb_jax.models.banded.BlockTridiag` in blocks of
+        ``b >= band`` (default ``band``): ``2 n b`` numbers instead of ``n^2``. Needs a stencil."""
+        if self.stencil is None:
+            raise ValueError("SparseRows.gram_banded needs rows on a grid stencil")
+        b = self.band if b is None else b
+        if b < self.band:
+            raise ValueError(f"SparseRows.gram_banded: block size {b} is below the stencil width {self.band}")
+        cols, cell = self._cell_gram(w)
+        return BlockTridiag.scatter(self.n, b, cols, cell)
 
     def scale(self, s: Float[Array, " M"]) -> SparseRows:
         return SparseRows(self.idx, self.val * s[:, None], self.n, self.stencil)

@@ -1,0 +1,70 @@
+"""The block-tridiagonal Gram storage and Cholesky solve against dense NumPy algebra."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax.models.banded import BlockTridiag, block_count
+from hjb_jax.models.bspline import BSplineModel
+
+
+def _banded_spd(n: int, w: int, rng) -> np.ndarray:
+    """A random SPD matrix with entries only for |r - c| <= w (diagonally dominant)."""
+    H = rng.normal(size=(n, n))
+    H = H + H.T
+    H[np.abs(np.subtract.outer(np.arange(n), np.arange(n))) > w] = 0.0
+    return H + (np.abs(H).sum(1).max() + 1.0) * np.eye(n)
+
+
+@pytest.mark.parametrize("n,b", [(10, 3), (37, 5), (5, 8), (64, 8), (9, 9)])
+def test_round_trip_matvec_and_solve_equal_dense(n, b):
+    rng = np.random.default_rng(n * 100 + b)
+    H = _banded_spd(n, min(b, n - 1), rng)
+    z = rng.normal(size=n)
+    with jax.enable_x64(True):
+        T = BlockTridiag.from_dense(jnp.asarray(H), b)
+        assert T.nb == block_count(n, b)
+        np.testing.assert_allclose(np.asarray(T.dense()), H, atol=0)
+        np.testing.assert_allclose(np.asarray(T @ jnp.asarray(z)), H @ z, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(float(T.trace()), np.trace(H), rtol=1e-12)
+        x = T.add_identity(2.0).cholesky().solve(jnp.asarray(z))
+        np.testing.assert_allclose(np.asarray(x), np.linalg.solve(H + 2 * np.eye(n), z), rtol=1e-10, atol=1e-12)
+        S = (T + T.scale(0.5)).dense()
+        np.testing.assert_allclose(np.asarray(S), 1.5 * H, rtol=1e-12)  # the padding stays out of sums
+
+
+def test_scatter_equals_the_dense_gram():
+    rng = np.random.default_rng(3)
+    n, b, P, k = 41, 6, 80, 4
+    starts = rng.integers(0, n - b, P)
+    rows = np.stack([s + np.sort(rng.choice(b + 1, k, replace=False)) for s in starts])
+    a = rng.normal(size=(P, k))
+    vals = a[:, :, None] * a[:, None, :]
+    G = np.zeros((n, n))
+    for p in range(P):
+        G[np.ix_(rows[p], rows[p])] += vals[p]
+    with jax.enable_x64(True):
+        T = BlockTridiag.scatter(n, b, jnp.asarray(rows), jnp.asarray(vals))
+        np.testing.assert_allclose(np.asarray(T.dense()), G, atol=1e-12)
+
+
+def test_bspline_gram_banded_equals_dense_gram_and_is_not_trivial():
+    m = BSplineModel.on_disc(1.5, 0.5)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(-1.5, 1.5, (300, 2)), jnp.float32)
+    w = jnp.asarray(rng.uniform(0.1, 2.0, 300), jnp.float32)
+    rows = m.critic_rows(x)
+    G = np.asarray(rows.gram(w))
+    Gb = np.asarray(rows.gram_banded(w).dense())
+    np.testing.assert_allclose(Gb, G, rtol=1e-5, atol=1e-5 * np.abs(G).max())
+    assert rows.band == m.band and m.band < m.n_basis - 1  # a real band, narrower than the matrix
+    with pytest.raises(ValueError, match="stencil width"):
+        rows.gram_banded(w, m.band - 1)
+    # the actor's interleaved rows (two inputs) have a band of their own
+    g = jnp.asarray(rng.normal(size=(300, 2)), jnp.float32)
+    out = rows.outer(g)
+    np.testing.assert_allclose(np.asarray(out.gram_banded(w).dense()), np.asarray(out.gram(w)),
+                               rtol=1e-5, atol=1e-5 * float(jnp.abs(out.gram(w)).max()))
