@@ -131,17 +131,17 @@ class _DenseBSpline(BSplineModel):
     def actor_rows(self, x):
         return DenseRows(super().actor_rows(x).dense())
 
-    def qp_penalty(self, scale):
+    def qp_penalty(self, ridge, weight):
         """The P-spline penalty written densely from Kronecker products (independent of the
-        block-tridiagonal scatter): ``scale (I + smoothness sum_k D_k^T D_k)``."""
-        P = np.eye(self.n_basis)
+        block-tridiagonal scatter): ``ridge I + smoothness weight h^-4 sum_k D_k^T D_k``."""
+        P = ridge * np.eye(self.n_basis)
         for k, s in enumerate(self.shape):
             D = np.diff(np.eye(s), 2, axis=0)
             L = np.ones((1, 1))
             for j, t in enumerate(self.shape):
                 L = np.kron(L, D.T @ D if j == k else np.eye(t))
-            P = P + self.smoothness * L
-        return scale * jnp.asarray(P, self.w_v.dtype)
+            P = P + self.smoothness * weight / self.spacing**4 * jnp.asarray(L)
+        return jnp.asarray(P, self.w_v.dtype)
 
 
 def test_sparse_subsolution_fit_equals_the_dense_solve():
@@ -157,8 +157,8 @@ def test_sparse_subsolution_fit_equals_the_dense_solve():
     env = C.build_env(C.validate(cfg))
     tr = envlib.flatten(envlib.rollout_explore(env, jax.random.PRNGKey(0), 60, 40))
     task = Task(env.cost, jnp.float32(0.1))
-    sparse = BSplineModel.on_disc(4.0, 0.8, smoothness=1.0)
-    dense = _DenseBSpline(sparse.lo, sparse.spacing, sparse.shape, smoothness=1.0)
+    sparse = BSplineModel.on_disc(4.0, 0.8, smoothness=1e-3)
+    dense = _DenseBSpline(sparse.lo, sparse.spacing, sparse.shape, smoothness=1e-3)
     s = SubsolutionSettings(n_positivity=300, max_contacts=300)
     f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
     with jax.enable_x64(True):  # the actor's LM runs in the model's dtype: compare in float64

@@ -60,8 +60,8 @@ class EnvConfig:
 class ModelConfig:
     type: str = "gp"  # gp | bspline | mlp (ppo: the PPO baselines' export)
     spacing: float = 0.5  # GP base-point grid spacing
-    knot_spacing: float = 0.3  # bspline: node spacing of the cubic B-spline grid over the training disc
-    smoothness: float = 0.0  # bspline: weight of the second-difference penalty, relative to the ridge
+    knot_spacing: float = 0.2  # bspline: node spacing of the cubic B-spline grid over the training disc
+    smoothness: float = 0.05  # bspline: weight of the mean squared second derivative of V in the critic QP
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
     lengthscale: float = 0.75
     jitter: float = 1e-2  # GP Gram-matrix jitter s2: keeps (K + s2 I)^{-1} small enough for float32

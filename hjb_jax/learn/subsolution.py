@@ -88,7 +88,8 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
         A, w = DenseRows(A.dense() @ T), w @ T
         P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(w.shape[0], dtype=w.dtype)
     else:
-        P = model.qp_penalty(reg * jnp.mean(jnp.abs(w)))
+        mw = jnp.mean(jnp.abs(w))
+        P = model.qp_penalty(reg * mw, mw)
     A, b = _unit_rows(A, b)
     res = solve_qp(P, -w, A, b, iters=iters)
     z = T @ res.z if whiten else res.z

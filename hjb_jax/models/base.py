@@ -110,10 +110,14 @@ class LinearHeads(ValueModel):
         """``actor_features`` as rows."""
         return DenseRows(self.actor_features(x))
 
-    def qp_penalty(self, scale) -> Float[Array, "p p"]:
-        """The QP's regulariser on the critic head: ``scale I`` (a ridge) unless a model needs more."""
+    def qp_penalty(self, ridge, weight) -> Float[Array, "p p"]:
+        """The QP's regulariser on the critic head: ``ridge I`` unless a model needs more.
+
+        ``weight`` is the objective's mean weight per head entry (``mean |J^T 1| / M``), the unit in
+        which a model may express a penalty on the function rather than on its weights."""
+        del weight
         p = self.critic_weights().shape[0]
-        return scale * jnp.eye(p, dtype=self.critic_weights().dtype)
+        return ridge * jnp.eye(p, dtype=self.critic_weights().dtype)
 
     def with_heads(self, critic_head=None, actor_head=None):
         """A copy with the linear heads replaced (``None`` keeps one)."""

@@ -61,8 +61,9 @@ class BSplineModel(LinearHeads):
         w_v: (n,) critic weights, ``n = prod(shape)``, nodes in C order.
         w_u: (n, m) actor weights (``m`` inputs).
         shape: static node count per axis.
-        smoothness: static weight of the second-difference penalty in the critic QP,
-            relative to its ridge (0: ridge only).
+        smoothness: static weight of the second-difference penalty in the critic QP: the
+            mean squared second derivative of ``V`` against the mean of ``V`` (0: ridge only;
+            see :meth:`qp_penalty`).
     """
 
     lo: Float[Array, " d"]
@@ -181,14 +182,18 @@ class BSplineModel(LinearHeads):
     def actor_rows(self, x):
         return self.critic_rows(x)
 
-    def qp_penalty(self, scale) -> BlockTridiag:
-        """``scale (I + smoothness sum_k D_k^T D_k)``, ``D_k`` the second differences of the weight
-        grid along axis ``k`` (a P-spline penalty): it damps the weights that few rows constrain.
+    def qp_penalty(self, ridge, weight) -> BlockTridiag:
+        """``ridge I + smoothness weight h^-4 sum_k D_k^T D_k``, ``D_k`` the second differences of
+        the weight grid along axis ``k`` (a P-spline penalty): it damps the weights that few rows
+        constrain. ``D_k w / h^2`` approximates ``d^2 V / dx_k^2`` at the nodes and ``weight`` is
+        about ``1 / n``, so the term is ``smoothness`` times the mean squared second derivative
+        of ``V`` over the grid, the same function penalty at any spacing.
+
         Block tridiagonal in the blocks of the critic rows' Gram matrix (``band``), so the QP's
         Newton matrix is formed and factored in ``O(n band^2)``."""
         n = self.n_basis
         dt = self.w_v.dtype
-        P = BlockTridiag.zeros(n, self.band, dt).add_identity(1.0)
+        P = BlockTridiag.zeros(n, self.band, dt).add_identity(ridge)
         if self.smoothness > 0:
             nodes = np.arange(n).reshape(self.shape)
             rows = []
@@ -197,9 +202,10 @@ class BSplineModel(LinearHeads):
                 rows.append(np.stack([a[..., :-2], a[..., 1:-1], a[..., 2:]], -1).reshape(-1, 3))
             rows = np.concatenate(rows)
             c = np.asarray([1.0, -2.0, 1.0])
-            vals = np.broadcast_to(self.smoothness * np.outer(c, c), (rows.shape[0], 3, 3))
-            P = P + BlockTridiag.scatter(n, self.band, jnp.asarray(rows), jnp.asarray(vals, dt))
-        return P.scale(scale)
+            vals = np.broadcast_to(np.outer(c, c), (rows.shape[0], 3, 3))
+            L = BlockTridiag.scatter(n, self.band, jnp.asarray(rows), jnp.asarray(vals, dt))
+            P = P + L.scale(self.smoothness * weight / self.spacing**4)
+        return P
 
     @property
     def band(self) -> int:
