@@ -372,3 +372,25 @@ def test_cli_run_writes_metrics_and_figures(tmp_path):
     assert saved["episodes"] == 2 and m["solve_us_median"] > 0
     names = {p.name for p in tmp_path.iterdir()}
     assert {"snapshot_000.png", "snapshot_050.png", "snapshot_060.png", "episode.gif"} <= names
+
+
+def test_exact_controller_runs_the_composer_on_exact_primitives(tmp_path):
+    """controller=exact needs no primitive directories, reaches the goal on the paper's street, and
+    its car primitive is Eq. (9) at the scene's speed (a wrong speed would be a different V)."""
+    from hjb_jax.checks import ConfigError
+    from hjb_jax.config.compose import ComposeConfig, validate_compose
+    from hjb_jax.reference.exact import exact_moving
+    from hjb_jax.runs.compose import _exact_primitives
+    from hjb_jax.runs.compose import run_compose as run
+
+    cfg = ComposeConfig(controller="exact", episodes=4, out_dir=str(tmp_path), figures=False, gif=False,
+                        timing_calls=20)
+    cfg.scenario.car_speed = 0.6
+    _, car = _exact_primitives(cfg)
+    x = jnp.asarray([[0.0, -2.5], [-3.5, 0.5], [3.0, 2.0]], jnp.float32)
+    V_ref, _ = exact_moving(Rectangle(4.0, 2.0), jnp.asarray([0.6, 0.0]), 0.5, x)
+    np.testing.assert_allclose(np.asarray(car.value(x)), np.asarray(V_ref), rtol=1e-5)
+    m = run(cfg)
+    assert m["controller"] == "exact" and m["collision_rate"] == 0.0 and m["success_rate"] >= 0.75
+    with pytest.raises(ConfigError, match="exact_q"):
+        validate_compose(ComposeConfig(controller="exact", exact_q=0.0))

@@ -1,6 +1,6 @@
 """``hjb-compose``: run a composed controller on a scenario (Hydra); metrics, figures, GIF.
 
-    hjb-compose goal=DIR obstacle=DIR [library=LIB] [controller=learned|oracle] [episodes=100] [seed=0]
+    hjb-compose goal=DIR obstacle=DIR [library=LIB] [controller=learned|exact|oracle] [episodes=100] [seed=0]
                 [p=..] [c=..] [V_min=..] [scenario=street_crossing] [scenario.car_speed=..]
                 [out_dir=DIR]
 

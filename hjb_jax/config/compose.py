@@ -21,7 +21,8 @@ class ComposeConfig:
     goal: str | None = None
     obstacle: str | None = None
     library: str | None = None  # with it, goal and obstacle are primitive names in this library
-    controller: str = "learned"
+    controller: str = "learned"  # learned | exact | oracle
+    exact_q: float = 0.5  # controller=exact: the running cost q of the exact primitives
     episodes: int = 100
     seed: int = 0
     out_dir: str = "outputs/compose"
@@ -40,8 +41,9 @@ class ComposeConfig:
 
 def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
     """Range checks of ``hjb-compose``'s config, one line naming the field."""
-    if cfg.controller not in ("learned", "oracle"):
-        raise ConfigError(f"controller must be learned or oracle (got {cfg.controller!r})")
+    if cfg.controller not in ("learned", "exact", "oracle"):
+        raise ConfigError(f"controller must be learned, exact or oracle (got {cfg.controller!r})")
+    check_positive("exact_q", cfg.exact_q)
     if cfg.controller == "learned":
         for k in ("goal", "obstacle"):
             if not getattr(cfg, k):

@@ -20,15 +20,35 @@ SNAPSHOT_STEPS = (0, 50, 100, 150, 200)
 
 
 def build_controller(cfg: ComposeConfig, scene):
-    """The learned composer or the oracle for ``scene`` (raises ConfigError /
-    PrimitiveLoadError on bad input)."""
+    """The composer on learned or exact primitives, or the oracle, for ``scene`` (raises
+    ConfigError / PrimitiveLoadError on bad input).
+
+    ``controller=exact`` runs the same composer as ``learned`` on the exact primitives of
+    MATH.md section 4 (Eq. (9) for the cars at the scene's speed, Eq. (8) for the goal square,
+    both with ``q = exact_q`` and no discount): it separates what learning loses from what the
+    composition itself can do.
+    """
     if cfg.controller == "oracle":
         from hjb_jax.compose.oracle import make_oracle
 
         return make_oracle(scene, c=cfg.c, margin=cfg.oracle_margin)
     from hjb_jax.compose.composer import make_composer
-    from hjb_jax.primitive.core import load_primitive
     from hjb_jax.scenarios.street import element_specs
+
+    if cfg.controller == "exact":
+        goal, car = _exact_primitives(cfg)
+    else:
+        goal, car = _learned_primitives(cfg)
+    try:
+        specs = element_specs(scene, goal, car)
+        return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
+                             domain_margin=cfg.domain_margin, pullback=cfg.pullback)
+    except ValueError as e:
+        raise ConfigError(f"obstacle={cfg.obstacle}: {e}") from None
+
+
+def _learned_primitives(cfg: ComposeConfig):
+    from hjb_jax.primitive.core import load_primitive
 
     goal_dir, car_dir = cfg.goal, cfg.obstacle
     if cfg.library:
@@ -38,13 +58,19 @@ def build_controller(cfg: ComposeConfig, scene):
             goal_dir, car_dir = resolve(cfg.library, cfg.goal), resolve(cfg.library, cfg.obstacle)
         except LibraryError as e:
             raise ConfigError(str(e)) from None
-    goal, car = load_primitive(goal_dir), load_primitive(car_dir)
-    try:
-        specs = element_specs(scene, goal, car)
-        return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
-                             domain_margin=cfg.domain_margin, pullback=cfg.pullback)
-    except ValueError as e:
-        raise ConfigError(f"obstacle={cfg.obstacle}: {e}") from None
+    return load_primitive(goal_dir), load_primitive(car_dir)
+
+
+def _exact_primitives(cfg: ComposeConfig):
+    from hjb_jax.element.geometry import Rectangle
+    from hjb_jax.primitive.exact import exact_primitive
+
+    sc = cfg.scenario
+    u_max = float(sc.u_max)
+    goal = exact_primitive(Rectangle(*map(float, sc.goal_size)), q=cfg.exact_q, kind="goal", u_max=u_max)
+    car = exact_primitive(Rectangle(*map(float, sc.car_size)), velocity=(float(sc.car_speed), 0.0),
+                          q=cfg.exact_q, kind="obstacle", u_max=u_max)
+    return goal, car
 
 
 def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
@@ -66,7 +92,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
         "n_obstacles": int(scene.n_cars), "controller": cfg.controller, "seed": int(cfg.seed),
         "rollout_seconds": rollout_s, "device": str(jax.devices()[0]),
     })
-    if cfg.controller == "learned":
+    if cfg.controller in ("learned", "exact"):
         metrics.update({"p": float(cfg.p), "c": float(cfg.c), "V_min": float(cfg.V_min),
                         "domain_margin": float(cfg.domain_margin), "pullback": float(cfg.pullback)})
     else:

@@ -8,7 +8,7 @@ defaults:
 goal: null        # goal primitive directory (hjb-train element=goal ...)
 obstacle: null    # car primitive directory, reused for every car (rotated by pi in -x lanes)
 library: null     # a primitive library (hjb-library list LIB): goal and obstacle are then names in it
-controller: learned   # learned | oracle
+controller: learned   # learned | exact (the same composer on the exact primitives of MATH.md 4) | oracle
 episodes: 100
 seed: 0
 out_dir: outputs/compose/${controller}-s${seed}
