@@ -209,3 +209,67 @@ def test_thin_data_is_warned_and_recorded(tmp_path):
     with pytest.warns(UserWarning, match="basis functions are touched by fewer than 10 visited states"):
         m = run(cfg, tmp_path, resolved=d)
     assert m["thin_basis"] > 0.05 * m["touched_basis"] > 0
+
+
+def _psi_quadrature(warp, x: np.ndarray) -> np.ndarray:
+    """psi(x) = -R0 + integral of psi' from a far-left point, by the trapezoid rule (float64):
+    independent of the closed-form softplus integral."""
+    out = np.empty_like(x)
+    for k in range(x.shape[1]):
+        a, w, r = warp.lo[k], warp.width, warp.ratio
+        far = a - 60 * w  # psi(far) = far to float64 precision
+        for i, xi in enumerate(x[:, k]):
+            t = np.linspace(far, xi, 40001)
+            dens = 1 + (r - 1) * (1 / (1 + np.exp(-(t - a) / w)) - 1 / (1 + np.exp(-(t - warp.hi[k]) / w)))
+            out[i, k] = far + np.trapezoid(dens, t)
+    return out
+
+
+def test_warped_basis_matches_brute_force_and_its_derivative():
+    from hjb_jax.models.bspline import Warp
+
+    warp = Warp([-1.0, -0.5], [1.0, 0.4], width=0.3, ratio=2.5)
+    m = BSplineModel.on_disc(2.0, 0.4, warp=warp)
+    assert m.shape[0] > grid_for(2.0, 0.4)[1][0]  # the refined axis has more nodes
+    rng = np.random.default_rng(7)
+    x = rng.uniform(-2.0, 2.0, (40, 2))
+    xi = _psi_quadrature(warp, x)
+    np.testing.assert_allclose(warp(x)[0], xi, atol=1e-6)
+    w = rng.normal(size=m.n_basis)
+    mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=w, warp=warp)
+    plain = BSplineModel(m.lo, m.spacing, m.shape)  # the same grid, unwarped, at the warped points
+    V = np.asarray(mw.value(jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(V, _brute(plain, xi, w), atol=5e-5 * np.max(np.abs(V)))
+    with jax.enable_x64(True):
+        m64 = jax.tree.map(lambda a: a.astype(jnp.float64) if isinstance(a, jax.Array) and a.dtype == jnp.float32
+                           else a, mw)
+        g = np.asarray(m64.grad_value(jnp.asarray(x)))
+        eps = 1e-6
+        val = lambda p: np.asarray(m64.value(jnp.asarray(p)))  # noqa: E731
+        fd = np.stack([(val(x + eps * e) - val(x - eps * e)) / (2 * eps) for e in np.eye(2)], -1)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+    one = Warp([-1.0, -0.5], [1.0, 0.4], ratio=1.0)
+    np.testing.assert_allclose(one(x)[0], x, atol=1e-12)  # ratio 1 is the identity
+
+
+def test_warp_round_trips_and_bad_warps_are_refused(tmp_path):
+    from hjb_jax.config import ConfigError, TrainConfig, build_model, validate
+    from hjb_jax.models.bspline import Warp
+    from hjb_jax.primitive.core import _skeleton, model_spec
+
+    cfg = TrainConfig()
+    cfg.model.type, cfg.model.knot_spacing, cfg.model.refine = "bspline", 0.5, 2.0
+    m = build_model(validate(cfg))
+    assert m.warp is not None and m.warp.ratio == 2.0
+    assert m.warp.lo[0] == pytest.approx(-2.0 - cfg.model.refine_margin, abs=1e-3)  # the 4x2 box, grown
+    spec = model_spec(m)
+    assert _skeleton(spec).warp == m.warp and _skeleton(spec).shape == m.shape
+    spec.pop("warp")  # a primitive written before the warp existed loads on the plain grid
+    assert _skeleton(spec).warp is None
+    with pytest.raises(ValueError, match="ratio"):
+        Warp([0.0], [1.0], ratio=0.5)
+    with pytest.raises(ValueError, match="below"):
+        Warp([1.0], [0.0])
+    cfg.model.refine = 0.5
+    with pytest.raises(ConfigError, match="model.refine"):
+        validate(cfg)

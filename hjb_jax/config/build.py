@@ -23,7 +23,7 @@ from hjb_jax.element.dynamics import ElementDynamics
 from hjb_jax.element.env import EnvParams
 from hjb_jax.learn.rules import Task, UpdateRule, first_order, maximal_subsolution, subsolution_distill
 from hjb_jax.models.base import ValueModel
-from hjb_jax.models.bspline import BSplineModel
+from hjb_jax.models.bspline import BSplineModel, Warp
 from hjb_jax.models.gp import GPModel, disc_base_points
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.reference.choice import Reference, choose_reference
@@ -109,7 +109,12 @@ def build_model(cfg: TrainConfig, key=None) -> ValueModel:
     if cfg.model.type == "gp":
         return _gp(cfg)
     if cfg.model.type == "bspline":
-        return BSplineModel.on_disc(cfg.env.domain_radius, cfg.model.knot_spacing, smoothness=cfg.model.smoothness)
+        m = cfg.model
+        warp = None
+        if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
+            pts = np.asarray(build_shape(cfg.element).boundary_points(512))
+            warp = Warp(pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin, m.refine_width, m.refine)
+        return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
     key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
     q = float(cfg.cost.q)
     scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0

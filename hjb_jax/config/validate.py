@@ -72,6 +72,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"model.type must be gp, bspline, mlp or ppo (got {m.type!r})")
     check_positive("model.knot_spacing", m.knot_spacing)
     check_nonneg("model.smoothness", m.smoothness)
+    if not float(check_finite("model.refine", m.refine)) >= 1.0:
+        raise ConfigError(f"model.refine must be >= 1 (1: no refinement; got {m.refine})")
+    check_nonneg("model.refine_margin", m.refine_margin)
+    check_positive("model.refine_width", m.refine_width)
     check_positive("model.spacing", m.spacing)
     check_positive("model.lengthscale", m.lengthscale)
     check_positive("model.jitter", m.jitter)

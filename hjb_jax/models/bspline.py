@@ -14,6 +14,22 @@ The grid covers the box ``[lo, lo + (shape - 3) h]^d`` on which every point has
 its four nodes per axis; a point outside it is read on the polynomial piece of
 the nearest cell (extrapolation), so a primitive is trusted only inside its
 training domain, as for the GP.
+
+**Local refinement by a coordinate warp.** Near the element the value function
+has its kinks: the cone at each convex corner, the concave kink behind a moving
+car. A smooth basis rounds a kink over about one spacing, and the maximal
+subsolution then carries that undershoot outward along every characteristic that
+passes the corner (measured: the whole corner sector of the static rectangle sat
+0.1 to 0.19 low at spacing 0.3). The basis may therefore be laid in warped
+coordinates ``xi_k = psi_k(x_k)``, ``B_j(x) = prod_k b((psi_k(x_k) - c_jk) / h)``,
+with the density
+
+    psi_k'(x) = 1 + (r - 1) [sigma((x - a_k) / w) - sigma((x - b_k) / w)],
+
+(``sigma`` the logistic function, ``psi_k`` its closed-form integral with
+softplus): the grid is ``r`` times finer on ``[a_k, b_k]`` (a box around the
+element) and unchanged far from it, and ``psi`` is smooth, so ``V`` stays C^2 and
+the rows keep their ``4^d`` stencil. ``r = 1`` is the plain grid.
 """
 
 from __future__ import annotations
@@ -22,6 +38,7 @@ import itertools
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -39,17 +56,61 @@ def _cubic(t: Float[Array, "..."]) -> tuple[Float[Array, "... 4"], Float[Array, 
     return b, db
 
 
-def grid_for(radius: float, spacing: float, d: int = 2) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Grid origin ``lo`` (d,) and node counts for the cube ``[-radius, radius]^d`` at ``spacing``.
+class Warp(eqx.Module):
+    """The per-axis coordinate warp ``psi`` of the module docstring (static numbers).
 
-    The first node sits one spacing below ``-radius`` and there are two nodes past
-    ``+radius``, so every point of the cube has its four nodes per axis.
+    Attributes:
+        lo, hi: the refined interval ``[a_k, b_k]`` per axis.
+        width: the logistic transition width ``w`` (> 0).
+        ratio: the refinement ``r >= 1`` inside the interval.
+    """
+
+    lo: tuple[float, ...] = eqx.field(static=True)
+    hi: tuple[float, ...] = eqx.field(static=True)
+    width: float = eqx.field(static=True)
+    ratio: float = eqx.field(static=True)
+
+    def __init__(self, lo, hi, width: float = 0.3, ratio: float = 2.0):
+        self.lo = tuple(float(v) for v in np.ravel(lo))
+        self.hi = tuple(float(v) for v in np.ravel(hi))
+        self.width, self.ratio = float(width), float(ratio)
+        if len(self.lo) != len(self.hi) or not all(a < b for a, b in zip(self.lo, self.hi)):
+            raise ValueError(f"model warp: lo {self.lo} must lie below hi {self.hi}, one pair per axis")
+        if not (self.width > 0 and self.ratio >= 1):
+            raise ValueError(f"model warp: width must be > 0 and ratio >= 1 (got {self.width}, {self.ratio})")
+
+    def to_dict(self) -> dict:
+        return {"lo": list(self.lo), "hi": list(self.hi), "width": self.width, "ratio": self.ratio}
+
+    def __call__(self, x):
+        """``(psi(x), psi'(x))`` elementwise over the last axis (d,), NumPy or JAX."""
+        xp = jnp if isinstance(x, jax.Array) else np
+        a, b = xp.asarray(self.lo, x.dtype), xp.asarray(self.hi, x.dtype)
+        w, k = self.width, self.ratio - 1.0
+        sp = (lambda z: jax.nn.softplus(z)) if xp is jnp else (lambda z: np.logaddexp(0.0, z))
+        sg = (lambda z: jax.nn.sigmoid(z)) if xp is jnp else (lambda z: 0.5 * (1 + np.tanh(z / 2)))
+        psi = x + k * w * (sp((x - a) / w) - sp((x - b) / w))
+        dpsi = 1.0 + k * (sg((x - a) / w) - sg((x - b) / w))
+        return psi, dpsi
+
+
+def grid_for(radius: float, spacing: float, d: int = 2, warp: Warp | None = None) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Grid origin ``lo`` (d,) and node counts for the cube ``[-radius, radius]^d`` at ``spacing``
+    (in the warped coordinates when ``warp`` is given).
+
+    The first node sits one spacing below the cube's image and there are two nodes past its
+    far end, so every point of the cube has its four nodes per axis.
     """
     if not (spacing > 0 and radius > 0 and d >= 1):
         raise ValueError(f"model.spacing and the domain radius must be > 0 and d >= 1 (got {spacing}, {radius}, {d})")
-    cells = int(np.ceil(2 * radius / spacing - 1e-9))
-    lo = np.full(d, -radius - spacing, np.float32)
-    return lo, (cells + 3,) * d
+    ends = np.asarray([[-radius] * d, [radius] * d], np.float64)
+    if warp is not None:
+        if len(warp.lo) != d:
+            raise ValueError(f"model warp has {len(warp.lo)} axes for a {d}-D grid")
+        ends = warp(ends)[0]
+    cells = np.ceil((ends[1] - ends[0]) / spacing - 1e-9).astype(int)
+    lo = (ends[0] - spacing).astype(np.float32)
+    return lo, tuple(int(c) + 3 for c in cells)
 
 
 class BSplineModel(LinearHeads):
@@ -61,6 +122,7 @@ class BSplineModel(LinearHeads):
         w_v: (n,) critic weights, ``n = prod(shape)``, nodes in C order.
         w_u: (n, m) actor weights (``m`` inputs).
         shape: static node count per axis.
+        warp: static :class:`Warp` of the coordinates, or ``None`` (the plain grid).
         smoothness: static weight of the second-difference penalty in the critic QP: the
             mean squared second derivative of ``V`` against the mean of ``V`` (0: ridge only;
             see :meth:`qp_penalty`).
@@ -72,10 +134,12 @@ class BSplineModel(LinearHeads):
     w_u: Float[Array, "n m"]
     shape: tuple[int, ...] = eqx.field(static=True)
     smoothness: float = eqx.field(static=True, default=0.0)
+    warp: Warp | None = eqx.field(static=True, default=None)
     critic_field: ClassVar[str] = "w_v"
     actor_field: ClassVar[str] = "w_u"
 
-    def __init__(self, lo, spacing, shape, w_v=None, w_u=None, m: int = 2, smoothness: float = 0.0):
+    def __init__(self, lo, spacing, shape, w_v=None, w_u=None, m: int = 2, smoothness: float = 0.0,
+                 warp: Warp | None = None):
         self.lo = jnp.asarray(lo, jnp.float32)
         self.spacing = jnp.asarray(spacing, jnp.float32)
         self.shape = tuple(int(s) for s in shape)
@@ -83,15 +147,19 @@ class BSplineModel(LinearHeads):
             raise ValueError(f"BSplineModel: shape {self.shape} must have one entry >= 4 per axis of lo "
                              f"{self.lo.shape}")
         self.smoothness = float(smoothness)
+        if warp is not None and len(warp.lo) != len(self.shape):
+            raise ValueError(f"BSplineModel: the warp has {len(warp.lo)} axes for a {len(self.shape)}-D grid")
+        self.warp = warp
         n = int(np.prod(self.shape))
         self.w_v = jnp.zeros(n, jnp.float32) if w_v is None else jnp.asarray(w_v, jnp.float32)
         self.w_u = jnp.zeros((n, m), jnp.float32) if w_u is None else jnp.asarray(w_u, jnp.float32)
 
     @classmethod
-    def on_disc(cls, radius: float, spacing: float, d: int = 2, m: int = 2, smoothness: float = 0.0) -> BSplineModel:
+    def on_disc(cls, radius: float, spacing: float, d: int = 2, m: int = 2, smoothness: float = 0.0,
+                warp: Warp | None = None) -> BSplineModel:
         """Zero weights on the grid that covers ``[-radius, radius]^d`` (see :func:`grid_for`)."""
-        lo, shape = grid_for(radius, spacing, d)
-        return cls(lo, spacing, shape, m=m, smoothness=smoothness)
+        lo, shape = grid_for(radius, spacing, d, warp)
+        return cls(lo, spacing, shape, m=m, smoothness=smoothness, warp=warp)
 
     @property
     def d(self) -> int:
@@ -104,7 +172,11 @@ class BSplineModel(LinearHeads):
     # --- the local view: (N, 4^d) node indices, values and directional derivatives
     def _local(self, x: Float[Array, "N d"]):
         d = self.d
-        u = (x - self.lo) / self.spacing  # node coordinates
+        if self.warp is None:
+            xi, dxi = x, None
+        else:
+            xi, dxi = self.warp(x)
+        u = (xi - self.lo) / self.spacing  # node coordinates
         hi = jnp.asarray([s - 3 for s in self.shape], u.dtype)
         cell = jnp.clip(jnp.floor(u), 1.0, hi)  # nodes cell-1 .. cell+2 exist
         t = u - cell
@@ -116,6 +188,8 @@ class BSplineModel(LinearHeads):
         ax = np.arange(d)
         bs = b[:, ax[None, :], offs]  # (N, 4^d, d): b along axis k at offset offs[:, k]
         dbs = db[:, ax[None, :], offs] / self.spacing
+        if dxi is not None:  # chain rule through the warp, axis by axis
+            dbs = dbs * dxi[:, None, :]
         return idx, bs, dbs
 
     def local_features(self, x: Float[Array, "N d"]) -> tuple[Int[Array, "N K"], Float[Array, "N K"]]:

@@ -24,7 +24,7 @@ import numpy as np
 
 from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
-from hjb_jax.models.bspline import BSplineModel
+from hjb_jax.models.bspline import BSplineModel, Warp
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.models.ppo import PPOModel
@@ -86,7 +86,8 @@ def model_spec(model) -> dict[str, Any]:
                 "value_scale": float(model.value_scale)}
     if isinstance(model, BSplineModel):
         return {"type": "bspline", "lo": np.asarray(model.lo).tolist(), "spacing": float(model.spacing),
-                "shape": list(model.shape), "smoothness": float(model.smoothness), "m": int(model.w_u.shape[1])}
+                "shape": list(model.shape), "smoothness": float(model.smoothness), "m": int(model.w_u.shape[1]),
+                "warp": None if model.warp is None else model.warp.to_dict()}
     if isinstance(model, PPOModel):
         return {"type": "ppo", "policy_sizes": model.policy_sizes, "value_sizes": model.value_sizes,
                 "activation": model.activation, "squash": model.squash}
@@ -102,7 +103,9 @@ def _skeleton(spec: dict[str, Any]):
         return MLPModel(jax.random.PRNGKey(0), spec["width"], spec["depth"], spec["input_scale"],
                         spec["value_scale"])
     if spec["type"] == "bspline":
-        return BSplineModel(spec["lo"], spec["spacing"], spec["shape"], m=spec["m"], smoothness=spec["smoothness"])
+        warp = spec.get("warp")  # absent in primitives written before the warp existed: the plain grid
+        return BSplineModel(spec["lo"], spec["spacing"], spec["shape"], m=spec["m"], smoothness=spec["smoothness"],
+                            warp=None if warp is None else Warp(**warp))
     if spec["type"] == "ppo":
         return PPOModel.skeleton(spec["policy_sizes"], spec["value_sizes"], spec["activation"], spec["squash"])
     raise ValueError(f"primitive.json: model.type must be 'gp', 'bspline', 'mlp' or 'ppo' (got {spec['type']!r})")
