@@ -273,3 +273,26 @@ def test_warp_round_trips_and_bad_warps_are_refused(tmp_path):
     cfg.model.refine = 0.5
     with pytest.raises(ConfigError, match="model.refine"):
         validate(cfg)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case,over,bar,deficit", [
+    ("rectangle", ["element=rectangle", "discount=0.1"], 0.03, None),
+    ("car", ["element=car", "discount=0"], 0.04, 0.05),
+])
+def test_seed_sweep_meets_the_issue_bars(tmp_path, case, over, bar, deficit):
+    """model=bspline at its shipped budget, seeds 0-9 (issue 14): V rel. RMSE below the bar on every
+    seed, mean policy cosine >= 0.99, and for the car the largest deficit <= 5% of max V.
+    Measured (2-core CPU): rectangle 0.019-0.026, car 0.016-0.031, car deficit <= 3.9%."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    rows = []
+    for seed in range(10):
+        cfg, d = train_config(["model=bspline", f"seed={seed}", "progress=false", "figures=false"] + over)
+        rows.append(run(cfg, tmp_path / f"{case}-{seed}", resolved=d))
+    rmse = [r["value_rel_rmse"] for r in rows]
+    assert max(rmse) <= bar, rmse
+    assert np.mean([r["policy_cosine"] for r in rows]) >= 0.99
+    if deficit is not None:
+        assert max(r["value_max_deficit"] for r in rows) <= deficit

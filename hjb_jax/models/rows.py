@@ -15,6 +15,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from hjb_jax.models.banded import BlockTridiag
@@ -119,12 +120,20 @@ class SparseRows(eqx.Module):
         return None if self.stencil is None else max(max(self.stencil) - min(self.stencil), 1)
 
     def _cell_gram(self, w):
-        """Per-cell sums of the rows' ``k x k`` products: ``(cols (n, k), blocks (n, k, k))``."""
+        """Per-cell sums of the rows' ``k x k`` products: ``(cols (n, k), blocks (n, k, k))``.
+
+        Only the ``k (k + 1) / 2`` products on and above the diagonal are formed and summed (the
+        sum over ``M`` rows is the cost), then mirrored per cell."""
         k = len(self.stencil)
         o = jnp.asarray(self.stencil, self.idx.dtype)
-        blocks = (w[:, None, None] * self.val[:, :, None]) * self.val[:, None, :]
+        iu, ju = np.triu_indices(k)
+        tri = (w[:, None] * self.val[:, iu]) * self.val[:, ju]  # (M, k (k + 1) / 2)
         base = self.idx[:, 0] - o[0]  # rows of one cell share a base: sum them first
-        cell = jax.ops.segment_sum(blocks.reshape(-1, k * k), base, num_segments=self.n).reshape(self.n, k, k)
+        cell_tri = jax.ops.segment_sum(tri, base, num_segments=self.n)
+        pos = np.zeros((k, k), np.int32)
+        pos[iu, ju] = np.arange(iu.size)
+        pos[ju, iu] = np.arange(iu.size)
+        cell = cell_tri[:, pos]  # (n, k, k), symmetric
         cols = jnp.arange(self.n, dtype=self.idx.dtype)[:, None] + o[None]
         return cols, cell
 

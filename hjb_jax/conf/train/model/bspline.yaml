@@ -7,4 +7,4 @@ defaults:
   - override /trainer: bspline
 
 model:
-  type: bspline   # model.knot_spacing (0.3) and model.smoothness: ModelConfig's defaults
+  type: bspline   # model.knot_spacing (0.2), model.smoothness (0.05), model.refine (1: off): ModelConfig's defaults
