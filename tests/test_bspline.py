@@ -174,15 +174,15 @@ def test_sparse_subsolution_fit_equals_the_dense_solve():
 
 
 def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
-    """model=bspline end to end, CI-sized (knot spacing 0.5, the GP's trainer: 40,000 transitions):
+    """model=bspline end to end, CI-sized (knot spacing 0.5 unrefined, the GP's trainer: 40,000 transitions):
     measured V rel. RMSE 0.041, cosine 0.990 on the static rectangle (seed 0); bar 0.06 / 0.98. The primitive
     saved by the run, loaded again, reproduces the run's own errors against the reference."""
     from hjb_jax import load_primitive
     from hjb_jax.cli.train import train_config
     from hjb_jax.runs.pipeline import run
 
-    cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "progress=false",
-                           "figures=false"])
+    cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "model.refine=1",
+                           "progress=false", "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "exact_static" and m["qp_converged"] == 1.0
     assert m["value_rel_rmse"] <= 0.06, m

@@ -62,7 +62,7 @@ class ModelConfig:
     spacing: float = 0.5  # GP base-point grid spacing
     knot_spacing: float = 0.2  # bspline: node spacing of the cubic B-spline grid over the training disc
     smoothness: float = 0.05  # bspline: weight of the mean squared second derivative of V in the critic QP
-    refine: float = 1.0  # bspline: the grid is this many times finer near the element (coordinate warp; 1: off)
+    refine: float = 2.0  # bspline: the grid is this many times finer near the element (coordinate warp; 1: off)
     refine_margin: float = 0.8  # bspline: the refined box is the element's bounding box grown by this (m)
     refine_width: float = 0.3  # bspline: width of the warp's smooth transition (m)
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin

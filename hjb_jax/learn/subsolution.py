@@ -97,13 +97,18 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
 
 
 def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
-             max_points: int = 12000):
+             max_points: int | None = None):
     """Fit ``mu_u`` to the Eq. (6) residual with the critic fixed (Levenberg-Marquardt).
 
     ``r_i = 1/2 (u_i - J_i mu_u)^T R (u_i - J_i mu_u) - A_critic_i``.
-    Uses the first ``max_points`` transitions (the actor has 2n parameters; more
-    points cost time and buy no accuracy). Returns ``(mu_u (n, 2), final RMS residual)``.
+    Uses the first ``max_points`` transitions, by default ``max(12000, 8 n)`` for ``n`` actor
+    basis functions (``2 n`` parameters). For the GP's few hundred functions more points cost
+    time and buy no accuracy; a local basis needs points in every function's support (12,000
+    points for the 13,000 actor weights of a refined B-spline grid left the policy cosine at
+    0.96). Returns ``(mu_u (n, 2), final RMS residual)``.
     """
+    if max_points is None:
+        max_points = max(12000, 8 * model.actor_weights().shape[0])
     tr = jax.tree.map(lambda a: a[:max_points], tr)
     R = task.cost.R
     V = model.value(tr.x)

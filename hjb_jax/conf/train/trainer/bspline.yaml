@@ -1,11 +1,13 @@
-# The maximal-subsolution rule for a local basis (model=bspline): one epoch of 4,000 x 50 =
-# 200,000 exploration transitions (the GP default takes 40,000), and room for their contacts.
-# Measured (experiments/sweep_bspline.py, knot spacing 0.2, smoothness 0.05), seeds 0-9: static
-# 4x2 rectangle V rel. RMSE median 0.023 (worst 0.026), cosine >= 0.996; car at 0.8 median 0.023
-# (worst 0.031). At 40,000 transitions spacing 0.3 gave 0.09; the finer grid needs the data.
+# The maximal-subsolution rule for a local basis (model=bspline): one epoch of 8,000 x 50 =
+# 400,000 exploration transitions (the GP default takes 40,000), and room for their contacts.
+# The refined grid (model.refine=2: 6,536 weights on the default 4x2 element) needs them:
+# measured on rectangle seed 1, 200,000 transitions gave V rel. RMSE 0.058 and 400,000 gave
+# 0.023 with band RMSE 0.022, level-set gap 0.022 and deficit 0.7% (the unrefined grid at
+# 200,000: 0.021, 0.022, 0.012, 2.6%, and 0.04 to 0.07 band RMSE behind a car's corners).
+# Per-seed figures: experiments/sweep_bspline.py and the README.
 name: bspline
 rule: maximal_subsolution
-n_envs: 4000
+n_envs: 8000
 subsolution:
-  max_contacts: 12000
+  max_contacts: 24000
   n_positivity: 4000
