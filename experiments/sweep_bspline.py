@@ -34,13 +34,14 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--first", type=int, default=0, help="first seed (seeds first .. first + seeds - 1)")
     p.add_argument("--model", default="bspline")
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(Path(__file__).parent / "out" / "sweep_bspline"))
     a = p.parse_args()
     cases = ["rectangle"] if a.quick else [c.strip() for c in a.cases.split(",")]
-    seeds = range(2 if a.quick else a.seeds)
+    seeds = range(a.first, a.first + (2 if a.quick else a.seeds))
     res: dict = {}
     for case in cases:
         rows = []
@@ -55,7 +56,7 @@ def main() -> None:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"model": a.model, "cases": res}, indent=1))
-    lines = [f"model={a.model}, seeds 0-{len(seeds) - 1}, shipped configs, this CPU", "",
+    lines = [f"model={a.model}, seeds {seeds[0]}-{seeds[-1]}, shipped configs, this CPU", "",
              "| case | V rel. RMSE median / worst | cosine worst | band RMSE worst | level gap worst "
              "| deficit worst | train s median |", "|---|---|---|---|---|---|---|"]
     for case, rows in res.items():
