@@ -14,7 +14,8 @@ process (ratios are the comparable figures on a shared machine):
 - ``bench_qcqp.py``: vmapped ``qcqp.solve`` (M = 1, 8, 32) against piqp;
 - ``bench_compose.py``: composer step p50/p99 with 8 obstacles; closed-loop
   street-crossing episodes/s over 100 vmapped seeds;
-- ``bench_scaling.py``: GP training step and prediction against base points.
+- ``bench_scaling.py``: GP training step and prediction against base points; B-spline
+  fit time and peak memory against weights (one process per size).
 
 Writes ``experiments/out/bench.json`` and ``experiments/out/bench.md`` and nothing else.
 ``--update-readme`` runs no benchmark: it replaces the README's benchmark section (between
@@ -67,7 +68,7 @@ def scripts(quick: bool) -> dict[str, list[str]]:
         + (["--n", "2000", "--n-piqp", "100", "--repeats", "2", "--piqp-repeats", "1"] if q else []),
         "compose": ["bench_compose.py", "--out", str(OUT / "bench_compose.json")] + (["--n", "300"] if q else []),
         "scaling": ["bench_scaling.py", "--json", str(OUT / "bench_scaling.json"), "--transitions", "3000"]
-        + (["--ns", "128", "256", "--repeats", "2"] if q else []),
+        + (["--quick"] if q else []),
     }
 
 
@@ -80,6 +81,27 @@ def _load(name: str) -> dict | None:
         return None
     p = OUT / {"qcqp": "bench_qcqp.json", "compose": "bench_compose.json"}.get(name, f"bench_{name}.json")
     return json.loads(p.read_text()) if p.is_file() else None
+
+
+def bspline_rows(bs: dict) -> list[str]:
+    """The B-spline scaling rows (fit time, peak RSS) from ``bench_scaling.py``'s ``bspline`` entry.
+
+    Sizes whose child process failed, or whose QP did not converge, are named in the fit row.
+    """
+    ok = [r for r in bs["rows"] if "error" not in r]
+    if len(ok) < 2:
+        return []
+    a, b = ok[0], ok[-1]
+    notes = [f"QP not converged at n = {r['n']:,}" for r in ok if not r["qp_converged"]]
+    notes += [f"n = {r['n']:,} {r['error']}" for r in bs["rows"] if "error" in r]
+    note = f" ({'; '.join(notes)})" if notes else ""
+    timed = "one fit after a warm-up" if bs["repeats"] == 1 else f"median of {bs['repeats']} after a warm-up"
+    return [f"| B-spline scaling {a['n']:,} -> {b['n']:,} weights ({bs['transitions']:,} rows): fit, "
+            f"critic QP + actor ({timed}; compile {a['compile_seconds']:.0f} -> "
+            f"{b['compile_seconds']:.0f} s apart){note} | {a['seconds']:.1f} -> {b['seconds']:.1f} s | | "
+            f"n^{bs['seconds_exponent']:.2f} | |",
+            f"| B-spline scaling: peak RSS of a one-size fit process | {a['peak_rss_mib']:,.0f} -> "
+            f"{b['peak_rss_mib']:,.0f} MiB | | n^{bs['rss_exponent']:.2f} | |"]
 
 
 def table(m: dict, seconds: dict) -> str:
@@ -134,13 +156,15 @@ def table(m: dict, seconds: dict) -> str:
                 L.append(f"| closed loop, {k}: street-crossing episodes/s ({cl['episodes']} vmapped seeds x "
                          f"{cl['steps_per_episode']} steps) | {cl['episodes_per_s']:,.0f} | | | |")
     sc = _load("scaling")
-    if sc:
+    if sc and sc.get("rows"):
         rows = sc["rows"]
         L.append(f"| GP scaling {rows[0]['n_base']} -> {rows[-1]['n_base']} base points: training step | "
                  f"{rows[0]['step_seconds']:.2f} -> {rows[-1]['step_seconds']:.2f} s | | "
                  f"n^{sc['step_exponent']:.2f} | |")
         L.append(f"| GP scaling: prediction of 10,000 points | {rows[0]['predict_seconds'] * 1e3:.1f} -> "
                  f"{rows[-1]['predict_seconds'] * 1e3:.1f} ms | | n^{sc['predict_exponent']:.2f} | |")
+    if sc and sc.get("bspline"):
+        L.extend(bspline_rows(sc["bspline"]))
     head = (f"Measured by `make bench` on {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['device']}), "
             f"Python {m['python']}; {time.strftime('%Y-%m-%d')}; total {sum(seconds.values()):.0f} s "
             f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}). Medians of 5 repeats unless stated; "
