@@ -2,7 +2,7 @@
 
     python experiments/bench_scaling.py [--parts gp bspline] [--quick]
         [--ns 128 256 512 1024] [--transitions 5000] [--repeats 5]
-        [--spacings 0.3 0.2 0.1 0.08] [--bspline-transitions 200000] [--bspline-repeats 1]
+        [--spacings 0.3 0.2 0.1 0.08] [--bspline-transitions 200000] [--bspline-repeats 3]
 
 GP: a *training step* is one update of the default rule (the maximal-subsolution
 critic QP, float64 interior point, plus the Levenberg-Marquardt actor) on a
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 FULL = {"ns": [128, 256, 512, 1024], "transitions": 5000, "repeats": 5,
-        "spacings": [0.3, 0.2, 0.1, 0.08], "bspline_transitions": 200_000, "bspline_repeats": 1}
+        "spacings": [0.3, 0.2, 0.1, 0.08], "bspline_transitions": 200_000, "bspline_repeats": 3}
 QUICK = {"ns": [128, 256], "transitions": 5000, "repeats": 2,
          "spacings": [0.5, 0.4], "bspline_transitions": 20_000, "bspline_repeats": 1}
 ROW_TAG = "BSPLINE_ROW "  # prefix of the one stdout line in which a child reports its size
