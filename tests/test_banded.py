@@ -68,3 +68,16 @@ def test_bspline_gram_banded_equals_dense_gram_and_is_not_trivial():
     out = rows.outer(g)
     np.testing.assert_allclose(np.asarray(out.gram_banded(w).dense()), np.asarray(out.gram(w)),
                                rtol=1e-5, atol=1e-5 * float(jnp.abs(out.gram(w)).max()))
+
+
+def test_solve_qp_refuses_a_penalty_in_the_wrong_storage():
+    from hjb_jax.learn.ipm import solve_qp
+
+    m = BSplineModel.on_disc(1.5, 0.5)
+    x = jnp.asarray(np.random.default_rng(1).uniform(-1.5, 1.5, (50, 2)), jnp.float32)
+    rows = m.critic_rows(x)
+    c, b = jnp.zeros(m.n_basis), jnp.ones(50)
+    with pytest.raises(ValueError, match="BlockTridiag exactly when"):
+        solve_qp(jnp.eye(m.n_basis), c, rows, b)  # dense P, stencil rows
+    with pytest.raises(ValueError, match="BlockTridiag exactly when"):
+        solve_qp(m.qp_penalty(1.0, 1.0), c, rows.dense(), b)  # banded P, dense rows

@@ -37,11 +37,6 @@ def spd_solver(H):
     return lambda rhs: jax.scipy.linalg.cho_solve((L, True), rhs)
 
 
-def gram_like(A, w, like):
-    """``A^T diag(w) A`` in the storage of ``like`` (dense, or block tridiagonal with its blocks)."""
-    return A.gram_banded(w, like.b) if isinstance(like, BlockTridiag) else A.gram(w)
-
-
 def add_identity(H, c):
     """``H + c I`` for a dense array or a :class:`BlockTridiag`."""
     return H.add_identity(c) if isinstance(H, BlockTridiag) else H + c * jnp.eye(H.shape[0], dtype=H.dtype)
@@ -86,8 +81,8 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
 
     Args:
         P: (n, n) SPD Hessian, dense or a :class:`~hjb_jax.models.banded.BlockTridiag`
-            (then the Newton matrix is formed and factored in that storage: the rows must be
-            ``SparseRows`` on a grid stencil no wider than its blocks).  c: (n,) linear term.
+            in blocks of the rows' ``band`` (``SparseRows`` on a grid stencil): the Newton matrix
+            is ``P + A.normal(w)``, formed and factored in that storage.  c: (n,) linear term.
         A: (M, n) constraint rows: an array, or a ``DenseRows`` / ``SparseRows``
             (``hjb_jax.models.rows``; the products then cost what the rows cost). Scale
             them to unit norm for conditioning.
@@ -102,6 +97,9 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
             iterations.
     """
     A = as_rows(A)
+    if isinstance(P, BlockTridiag) != (A.band is not None):
+        raise ValueError("solve_qp: P must be a BlockTridiag exactly when the rows are on a grid stencil "
+                         f"(got P {type(P).__name__}, rows band {A.band})")
     n, M = c.shape[0], b.shape[0]
     dt = c.dtype
     z = jnp.zeros(n, dt)
@@ -112,7 +110,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
         rd = P @ z + c + A.rmatvec(y)
         rp = A.matvec(z) + s - b
         w = y / s
-        H = P + gram_like(A, w, P)
+        H = P + A.normal(w)  # P must share the rows' storage (dense, or blocks of their band)
         H = add_identity(H, reg * trace(H) / n)
         solve_H = spd_solver(H)
 

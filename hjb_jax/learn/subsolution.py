@@ -116,7 +116,6 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
     a_critic = tr.cost + gV - task.discount * V
     J = model.actor_rows(tr.x)
     n = model.actor_weights().shape[0]
-    banded = J.band is not None
 
     def resid(mu_u):
         us = J.matmat(mu_u)
@@ -128,7 +127,7 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
         g = (us - tr.u) @ R.T  # dr/du*, (N, 2)
         Jr = J.outer(g)  # rows of dr/d mu_u, over the 2n entries of mu_u
         # A local basis on a grid: the Gauss-Newton matrix is block tridiagonal (O(n b^2), not (2n)^3)
-        H = Jr.gram_banded(jnp.ones_like(r)) if banded else Jr.gram(jnp.ones_like(r))
+        H = Jr.normal(jnp.ones_like(r))
         lam = damping * trace(H) / (2 * n)
         step = spd_solver(add_identity(H, lam))(Jr.rmatvec(r))
         return mu_u - step.reshape(n, 2)

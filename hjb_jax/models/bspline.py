@@ -83,14 +83,12 @@ class Warp(eqx.Module):
         return {"lo": list(self.lo), "hi": list(self.hi), "width": self.width, "ratio": self.ratio}
 
     def __call__(self, x):
-        """``(psi(x), psi'(x))`` elementwise over the last axis (d,), NumPy or JAX."""
-        xp = jnp if isinstance(x, jax.Array) else np
-        a, b = xp.asarray(self.lo, x.dtype), xp.asarray(self.hi, x.dtype)
+        """``(psi(x), psi'(x))`` elementwise over the last axis (d,)."""
+        x = jnp.asarray(x)
+        a, b = jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype)
         w, k = self.width, self.ratio - 1.0
-        sp = (lambda z: jax.nn.softplus(z)) if xp is jnp else (lambda z: np.logaddexp(0.0, z))
-        sg = (lambda z: jax.nn.sigmoid(z)) if xp is jnp else (lambda z: 0.5 * (1 + np.tanh(z / 2)))
-        psi = x + k * w * (sp((x - a) / w) - sp((x - b) / w))
-        dpsi = 1.0 + k * (sg((x - a) / w) - sg((x - b) / w))
+        psi = x + k * w * (jax.nn.softplus((x - a) / w) - jax.nn.softplus((x - b) / w))
+        dpsi = 1.0 + k * (jax.nn.sigmoid((x - a) / w) - jax.nn.sigmoid((x - b) / w))
         return psi, dpsi
 
 
@@ -107,7 +105,7 @@ def grid_for(radius: float, spacing: float, d: int = 2, warp: Warp | None = None
     if warp is not None:
         if len(warp.lo) != d:
             raise ValueError(f"model warp has {len(warp.lo)} axes for a {d}-D grid")
-        ends = warp(ends)[0]
+        ends = np.asarray(warp(ends)[0], np.float64)
     cells = np.ceil((ends[1] - ends[0]) / spacing - 1e-9).astype(int)
     lo = (ends[0] - spacing).astype(np.float32)
     return lo, tuple(int(c) + 3 for c in cells)

@@ -48,6 +48,10 @@ class DenseRows(eqx.Module):
         """``A^T diag(w) A``: (n, n)."""
         return (self.a.T * w) @ self.a
 
+    def normal(self, w: Float[Array, " M"]) -> Float[Array, "n n"]:
+        """``A^T diag(w) A`` in the storage a Newton solve should use: here dense."""
+        return self.gram(w)
+
     def scale(self, s: Float[Array, " M"]) -> DenseRows:
         """Row ``i`` times ``s_i``."""
         return DenseRows(self.a * s[:, None])
@@ -136,6 +140,11 @@ class SparseRows(eqx.Module):
         cell = cell_tri[:, pos]  # (n, k, k), symmetric
         cols = jnp.arange(self.n, dtype=self.idx.dtype)[:, None] + o[None]
         return cols, cell
+
+    def normal(self, w: Float[Array, " M"]) -> BlockTridiag | Float[Array, "n n"]:
+        """``A^T diag(w) A`` in the storage a Newton solve should use: block tridiagonal in blocks
+        of ``band`` on a grid stencil, dense otherwise."""
+        return self.gram(w) if self.stencil is None else self.gram_banded(w)
 
     def gram_banded(self, w: Float[Array, " M"], b: int | None = None) -> BlockTridiag:
         """``A^T diag(w) A`` as a :class:`~hjb_jax.models.banded.BlockTridiag` in blocks of
