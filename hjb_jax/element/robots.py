@@ -49,7 +49,7 @@ from jaxtyping import Array, ArrayLike, Float
 from hjb_jax.checks import ConfigError, check_positive
 
 __all__ = ["ROBOTS", "DoubleIntegrator", "RelativeDynamics", "Robot", "SingleIntegrator", "Unicycle",
-           "robot_from_name", "rotate", "wrap_angle"]
+           "robot_from_dict", "robot_from_name", "robot_to_dict", "rotate", "wrap_angle"]
 
 
 def wrap_angle(a: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
@@ -370,3 +370,30 @@ def robot_from_name(name: str, **options) -> Robot:
     if name == "unicycle":
         return Unicycle(r_omega)
     return ROBOTS[name]()
+
+
+def robot_to_dict(robot: Robot) -> dict:
+    """JSON description of ``robot``: ``{"name": ..., "options": {...}}`` (a primitive stores it).
+    A user-defined robot is described by its ``name`` and no options."""
+    opts = {}
+    if isinstance(robot, Unicycle):
+        opts["r_omega"] = float(np.asarray(robot.r_omega))
+    return {"name": str(robot.name), "state_dim": int(robot.state_dim), "options": opts}
+
+
+def robot_from_dict(d: dict | None, robot: Robot | None = None) -> Robot:
+    """The robot of :func:`robot_to_dict`'s ``d`` (``None``: a primitive written before robots
+    existed, the single integrator). ``robot``, when given, is used instead and must carry the
+    same name and state dimension (a user-defined robot is passed this way).
+    Raises ``ConfigError`` naming the field."""
+    d = {"name": "single_integrator", "state_dim": 2, "options": {}} if d is None else d
+    if robot is not None:
+        if robot.name != d.get("name") or int(robot.state_dim) != int(d.get("state_dim", robot.state_dim)):
+            raise ConfigError(f"robot: the primitive was trained for robot {d.get('name')!r} "
+                              f"(state_dim {d.get('state_dim')}); the robot given is {robot.name!r} "
+                              f"(state_dim {robot.state_dim})")
+        return robot
+    if d.get("name") not in ROBOTS:
+        raise ConfigError(f"robot: the primitive was trained for robot {d.get('name')!r}, which is not one of "
+                          f"{', '.join(ROBOTS)}; pass that robot (an hjb_jax.element.robots.Robot) to load it")
+    return robot_from_name(d["name"], **d.get("options", {}))

@@ -24,6 +24,7 @@ import numpy as np
 
 from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
+from hjb_jax.element.robots import Robot, SingleIntegrator, robot_from_dict, robot_to_dict
 from hjb_jax.models.bspline import BSplineModel, Warp
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
@@ -45,6 +46,8 @@ class Primitive(eqx.Module):
         domain_radius: radius of the training disc: trusted only inside it.
         u_max: deployment input bound.
         kind: ``"goal"`` or ``"obstacle"`` or ``"element"`` (static metadata).
+        robot: the robot it was trained for (``hjb_jax.element.robots``; the single integrator
+            by default): the state ``x`` is that robot's relative state, (N, robot.state_dim).
     """
 
     model: eqx.Module
@@ -55,21 +58,23 @@ class Primitive(eqx.Module):
     domain_radius: jax.Array
     u_max: jax.Array
     kind: str = eqx.field(static=True, default="element")
+    robot: Robot = eqx.field(default_factory=SingleIntegrator)
 
     def value(self, x):
-        """V: (N, 2) -> (N,)."""
+        """V: (N, n) -> (N,) (``n = robot.state_dim``)."""
         return self.model.value(x)
 
     def policy(self, x):
-        """u*: (N, 2) -> (N, 2)."""
+        """u*: (N, n) -> (N, m), in the element frame."""
         return self.model.policy(x)
 
     def grad_value(self, x):
+        """grad V: (N, n) -> (N, n)."""
         return self.model.grad_value(x)
 
     def in_domain(self, x):
-        """(N, 2) -> (N,) bool: inside the training disc."""
-        return jnp.linalg.norm(x, axis=-1) <= self.domain_radius
+        """(N, n) -> (N,) bool: the relative position inside the training disc."""
+        return jnp.linalg.norm(x[..., :2], axis=-1) <= self.domain_radius
 
     @property
     def motion(self) -> dict[str, Any]:
@@ -135,6 +140,7 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
         "domain_radius": float(prim.domain_radius),
         "u_max": float(prim.u_max),
         "model": model_spec(prim.model),
+        "robot": robot_to_dict(prim.robot),
         "n_leaves": len(arrays),
         "config": config or {},
         "metrics": metrics or {},
@@ -173,8 +179,13 @@ def _check_meta(path, meta: dict, arrays) -> None:
         raise PrimitiveLoadError(f"{path}: the model checkpoint holds NaN or inf weights")
 
 
-def load_primitive(directory) -> Primitive:
-    """Read a primitive written by ``save_primitive`` (or ``hjb-train``)."""
+def load_primitive(directory, robot: Robot | None = None) -> Primitive:
+    """Read a primitive written by ``save_primitive`` (or ``hjb-train``).
+
+    ``robot``: pass the robot of a primitive trained for a user-defined robot (one that
+    ``hjb_jax.element.robots.robot_from_name`` does not know); its name and state dimension
+    must match the stored ones. A primitive written before robots existed is the single
+    integrator's."""
     d = Path(directory)
     meta_path = d / "primitive.json"
     if not meta_path.is_file():
@@ -197,10 +208,14 @@ def load_primitive(directory) -> Primitive:
         shape = geometry.shape_from_dict(meta["shape"])
         c = meta["cost"]
         _check_meta(meta_path, meta, new)
+        try:
+            rob = robot_from_dict(meta.get("robot"), robot)
+        except ValueError as e:
+            raise PrimitiveLoadError(f"{meta_path}: {e}") from None
         return Primitive(model=model, shape=shape, velocity=jnp.asarray(meta["velocity"], jnp.float32),
                          cost=Cost(c["q"], c["R"], c["u_c"]), discount=jnp.float32(meta["discount"]),
                          domain_radius=jnp.float32(meta["domain_radius"]),
-                         u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"))
+                         u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"), robot=rob)
     except PrimitiveLoadError:
         raise
     except (KeyError, TypeError) as e:
