@@ -3,17 +3,30 @@
 A scene is a list of :class:`ElementSpec` (a primitive, a pose and the
 element's world-frame velocity). :func:`make_composer` checks it (outside jit)
 and packs it into a :class:`Composer` pytree; :func:`compose_step` is the pure,
-jittable, vmappable control law
+jittable, vmappable control law, in the robot's own input space (MATH.md section 8),
 
-    u = argmin_u |u - u_g|^2   s.t.   Eq. (11) for each active obstacle,  |u| <= u_max
+    u = argmin_u (u - u_g)^T R (u - u_g)   s.t.   Eq. (11) for each active obstacle,
+                                                  u^T R u <= u_max^2
 
-(Eq. (12)), solved exactly by :func:`hjb_jax.qcqp.exact.solve`.
+(Eq. (12); ``R`` the robot's input weight), solved exactly by :func:`hjb_jax.qcqp.exact.solve`
+in the scaled input ``w = R^{1/2} u`` (``robot.scale_input``), where it is today's problem
+``min |w - w_g|^2, |w| <= u_max`` with the rows mapped by ``R^{-1/2}``. For a robot with
+``R = I`` (the single and double integrators: the class does not override ``Robot.R``) no
+scaling is done at all, so the single integrator's numbers are exactly those of the planar
+composer.
 
-Frames (MATH.md section 6): obstacle ``j`` with pose ``(p_j, theta_j)`` is
-evaluated at ``x_j = Rot(theta_j)^T (p_agent - p_j)`` and its policy is rotated
-back, ``u*_world = Rot(theta_j) u*_j``. Each primitive keeps the motion it was
-trained with; the composer never reads element velocities at run time (they
-are checked once, at construction, against the primitive's training motion).
+Robots and frames (MATH.md sections 6 and 8): the agent's state is its *world state*
+``s`` (``robot.state_dim``,: the position for the single integrator, ``(P, Theta)`` for
+the unicycle, ``(P, W)`` for the double integrator). Obstacle ``j`` with pose
+``(p_j, theta_j)`` and world velocity ``v_j`` is evaluated at its relative state
+``x_j = robot.relative_state(s, p_j, theta_j, v_j)`` (for the single integrator
+``Rot(theta_j)^T (p_agent - p_j)``), and its element-frame ``u*_j`` and Eq. (11) row return
+to the robot's input by ``robot.input_from_element_frame`` (``Rot(theta_j)`` for the
+integrators, the identity for the unicycle). Each primitive keeps the motion it was trained
+with; the composer reads element velocities only from the scene (they are checked once, at
+construction, against the primitive's training motion) and only where the relative state
+holds a velocity (the double integrator's). Every primitive of a scene must be trained for
+the same robot; :func:`make_composer` refuses a mix, naming the field ``robot``.
 
 Eq. (11) with the corrected sign, in the general ``R``, ``u_c`` form of Eq. (10)
 and divided by ``p V^{p-1} > 0`` (the same half-plane, but finite as ``V -> 0``):
@@ -21,9 +34,11 @@ and divided by ``p V^{p-1} > 0`` (the same half-plane, but finite as ``V -> 0``)
     (u* - u_c)^T R u  <=  (c / p) (V^p - V_min) V^{1-p}
                           + 1/2 u*^T R u* - 1/2 u_c^T R u_c - q + lambda V,
 
-all in the element frame; the row is rotated to the world frame by
-``Rot(theta_j)``. ``V`` is floored at ``v_floor`` so that ``V <= 0`` (inside the
-element, or a learned undershoot) gives a finite row.
+all in the element frame (Eq. (14) of MATH.md: the same row for any ``g``); the row is
+mapped to the robot's input by ``robot.input_from_element_frame`` (which must be the
+transpose of ``input_to_element_frame``: an orthogonal map, checked at construction).
+``V`` is floored at ``v_floor`` so that ``V <= 0`` (inside the element, or a learned
+undershoot) gives a finite row.
 """
 
 from __future__ import annotations
@@ -38,12 +53,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from hjb_jax.compose.frames import pull_back, rotate, to_element_frame
+from hjb_jax.compose.frames import pull_back
 from hjb_jax.compose.spec import ElementSpec
+from hjb_jax.element.robots import Robot, robot_to_dict
 from hjb_jax.primitive.core import Primitive
 from hjb_jax.qcqp import exact as qcqp
 
-__all__ = ["ComposeInfo", "Composer", "ObstacleGroup", "cbf_row", "compose_step", "make_composer"]
+__all__ = ["ComposeInfo", "Composer", "ObstacleGroup", "cbf_row", "compose_step", "from_element_frame",
+           "make_composer", "relative_states"]
 
 
 def _deployable(prim: Primitive) -> Primitive:
@@ -57,12 +74,15 @@ class ObstacleGroup(eqx.Module):
     Attributes:
         primitive: the shared primitive.
         heading: (n,) headings ``theta_j``.
+        velocity: (n, 2) world velocities ``v_j`` (read only by robots whose relative state
+            holds a velocity).
         c: (n,) CBF rates.
         index: static positions of these obstacles in ``element_positions``.
     """
 
     primitive: Primitive
     heading: Float[Array, " n"]
+    velocity: Float[Array, "n 2"]
     c: Float[Array, " n"]
     index: tuple[int, ...] = eqx.field(static=True)
 
@@ -71,37 +91,48 @@ class Composer(eqx.Module):
     """The composed controller of Eq. (12) for one scene (a pytree; numbers are traced).
 
     Attributes:
+        robot: the robot every primitive was trained for (the agent's dynamics).
         goal: goal primitive.
         goal_position: (2,) goal position (default for :func:`compose_step`).
         goal_heading: () goal heading.
+        goal_velocity: (2,) goal world velocity.
         groups: obstacle groups (one per distinct primitive).
         p: () sharpening exponent, ``0 < p <= 1`` (the paper's ``q``).
         V_min: () safety level, ``h = V^p - V_min``.
         u_max: () input bound of Eq. (12).
         domain_margin: () an obstacle is active iff ``|x_j| <= domain_radius - domain_margin``.
         pullback: () fraction of the goal's domain radius onto which the goal state is pulled.
+        scale: (m, m) ``L^T`` with ``R = L L^T`` (``w = scale @ u``: ``robot.scale_input``).
+        unscale: (m, m) its inverse (``u = unscale @ w``: ``robot.unscale_input``).
         n_obstacles: static number of obstacles ``J``.
         v_floor: static floor on ``V`` inside Eq. (11) (keeps ``V^{1-p}``, ``V^p`` finite).
         sign: static +1 (Eq. (11), corrected) or -1 (the paper's printed sign, for tests only).
+        scaled: static; False when the robot's ``R`` is ``I`` by construction (its class keeps
+            ``Robot.R``): Eq. (12) is then solved in ``u`` itself, with no scaling.
     """
 
+    robot: Robot
     goal: Primitive
     goal_position: Float[Array, " 2"]
     goal_heading: Float[Array, ""]
+    goal_velocity: Float[Array, " 2"]
     groups: tuple[ObstacleGroup, ...]
     p: Float[Array, ""]
     V_min: Float[Array, ""]
     u_max: Float[Array, ""]
     domain_margin: Float[Array, ""]
     pullback: Float[Array, ""]
+    scale: Float[Array, "m m"]
+    unscale: Float[Array, "m m"]
     n_obstacles: int = eqx.field(static=True)
     v_floor: float = eqx.field(static=True, default=1e-6)
     sign: int = eqx.field(static=True, default=1)
+    scaled: bool = eqx.field(static=True, default=False)
 
-    def step(self, agent_pos: Float[ArrayLike, " 2"], element_positions: Float[ArrayLike, "J 2"]
-             ) -> tuple[Float[Array, " 2"], ComposeInfo]:
+    def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
+             ) -> tuple[Float[Array, " m"], ComposeInfo]:
         """:func:`compose_step` as a method (the controller interface of ``scenarios``)."""
-        return compose_step(self, agent_pos, element_positions)
+        return compose_step(self, agent_state, element_positions)
 
     @property
     def headings(self) -> Float[Array, " J"]:
@@ -127,20 +158,22 @@ class ComposeInfo(NamedTuple):
         V: (J,) ``V_j`` at the agent (0 for inactive obstacles).
         h: (J,) ``h_j = max(V_j, v_floor)^p - V_min`` (0 for inactive obstacles).
         active: (J,) bool, obstacle inside its trusted domain (its row is in the QP).
-        G: (J, 2) world-frame rows of Eq. (11) (zero rows for inactive obstacles).
+        G: (J, m) rows of Eq. (11) in the robot's input (world frame for the integrators;
+            zero rows for inactive obstacles): ``G u <= rhs``.
         rhs: (J,) right-hand sides (1 for inactive obstacles: ``0 u <= 1``).
-        u_goal: (2,) ``u_g``, the goal primitive's world-frame input.
+        u_goal: (m,) ``u_g``, the goal primitive's input in the robot's input frame.
         feasible: () bool, from :func:`hjb_jax.qcqp.exact.solve`; also False when an input
             position was NaN/inf or a model gave NaN/inf inside its trusted disc.
-        violation: () largest normalised row violation of the returned ``u``.
+        violation: () largest normalised row violation of the returned ``u`` (in the scaled
+            input ``w = R^{1/2} u`` where the robot's ``R`` is not ``I``).
     """
 
     V: Float[Array, " J"]
     h: Float[Array, " J"]
     active: Bool[Array, " J"]
-    G: Float[Array, "J 2"]
+    G: Float[Array, "J m"]
     rhs: Float[Array, " J"]
-    u_goal: Float[Array, " 2"]
+    u_goal: Float[Array, " m"]
     feasible: Bool[Array, ""]
     violation: Float[Array, ""]
 
@@ -204,22 +237,62 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
     if not np.all(np.isfinite(cs) & (cs > 0)):
         raise ValueError(f"c must be > 0 (got {cs.tolist()})")
     g = goals[0]
+    robot = _scene_robot(g, obstacles)
     u_max = float(g.primitive.u_max) if u_max is None else float(u_max)
     if not (math.isfinite(u_max) and u_max > 0):
         raise ValueError(f"u_max must be > 0 (got {u_max})")
     by_prim: dict[int, list[int]] = {}
     for j, e in enumerate(obstacles):
         by_prim.setdefault(id(e.primitive), []).append(j)
+    f32 = jnp.float32
     groups = tuple(
         ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
-                      heading=jnp.asarray([obstacles[j].heading for j in idx], jnp.float32),
-                      c=jnp.asarray(cs[idx], jnp.float32), index=tuple(idx))
+                      heading=jnp.asarray([obstacles[j].heading for j in idx], f32),
+                      velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2),
+                      c=jnp.asarray(cs[idx], f32), index=tuple(idx))
         for idx in by_prim.values())
-    f32 = jnp.float32
-    return Composer(goal=_deployable(g.primitive), goal_position=jnp.asarray(g.position, f32),
-                    goal_heading=f32(g.heading), groups=groups, p=f32(p), V_min=f32(V_min),
-                    u_max=f32(u_max), domain_margin=f32(domain_margin), pullback=f32(pullback),
-                    n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign))
+    scaled = type(robot).R is not Robot.R
+    eye = jnp.eye(int(robot.input_dim), dtype=f32)
+    scale = jax.vmap(robot.scale_input, out_axes=1)(eye) if scaled else eye  # columns: images of e_i
+    unscale = jax.vmap(robot.unscale_input, out_axes=1)(eye) if scaled else eye
+    return Composer(robot=robot, goal=_deployable(g.primitive), goal_position=jnp.asarray(g.position, f32),
+                    goal_heading=f32(g.heading), goal_velocity=jnp.asarray(g.velocity, f32), groups=groups,
+                    p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
+                    pullback=f32(pullback), scale=jnp.asarray(scale, f32), unscale=jnp.asarray(unscale, f32),
+                    n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled))
+
+
+def _robot_label(robot: Robot) -> str:
+    d = robot_to_dict(robot)
+    opts = ", ".join(f"{k} {v:g}" for k, v in d["options"].items())
+    return f"{d['name']!r} (state_dim {d['state_dim']}{', ' + opts if opts else ''})"
+
+
+def _scene_robot(goal: ElementSpec, obstacles: Sequence[ElementSpec]) -> Robot:
+    """The one robot of a scene: every primitive's ``robot`` must be the goal's (same class and
+    options), with two inputs and orthogonal input-frame maps. Raises ``ValueError`` naming ``robot``."""
+    robot = goal.primitive.robot
+    want = (type(robot), robot_to_dict(robot))
+    for e in obstacles:
+        r = e.primitive.robot
+        if (type(r), robot_to_dict(r)) != want:
+            raise ValueError(f"robot: element '{e.name or e.role}' has a primitive trained for robot "
+                             f"{_robot_label(r)}, but the goal's primitive was trained for {_robot_label(robot)}; "
+                             "compose primitives of one robot")
+    if int(robot.input_dim) != 2:
+        raise ValueError(f"robot: the composer's exact QP needs a planar input (input_dim 2); robot "
+                         f"{robot.name!r} has input_dim {robot.input_dim}")
+    # Eq. (11) rows go back to the robot's input by input_from_element_frame, which is right when it
+    # is the transpose of input_to_element_frame (true of rotations and of the identity).
+    eye = jnp.eye(2, dtype=jnp.float32)
+    for th in (0.7, -2.3):
+        to = np.asarray(jax.vmap(lambda u, t=th: robot.input_to_element_frame(u, t), out_axes=1)(eye))
+        back = np.asarray(jax.vmap(lambda u, t=th: robot.input_from_element_frame(u, t), out_axes=1)(eye))
+        if not (np.allclose(back, to.T, atol=1e-5) and np.allclose(to.T @ to, np.eye(2), atol=1e-5)):
+            raise ValueError(f"robot: {robot.name!r}'s input_from_element_frame must be the transpose (and "
+                             "inverse) of input_to_element_frame, an orthogonal map, for the composer to map "
+                             "Eq. (11) rows back to the robot's input")
+    return robot
 
 
 # ----------------------------------------------------------------------------- Eq. (11)
@@ -263,20 +336,35 @@ def _take_rows(x: Float[Array, "J ..."], index: tuple[int, ...]) -> Float[Array,
     return x[np.asarray(index)]
 
 
-def _group_rows(composer: Composer, agent_pos, pos):
-    """Eq. (11) for every obstacle, group by group (each group's primitive evaluated once on
-    its stacked element-frame states), returned in ``element_positions`` order.
+def relative_states(robot: Robot, agent_state: Float[Array, " n"], positions: Float[Array, "k 2"],
+                    headings: Float[Array, " k"], velocities: Float[Array, "k 2"]) -> Float[Array, "k n"]:
+    """The agent's relative state in each element's frame, ``robot.relative_state`` per element: (k, n)."""
+    return jax.vmap(robot.relative_state, in_axes=(None, 0, 0, 0))(agent_state, positions, headings, velocities)
 
-    Returns ``V, h, active, G, rhs, lost``: (J,), (J,), (J,) bool, (J, 2), (J,), () bool."""
+
+def from_element_frame(robot: Robot, u_elem: Float[Array, "k m"], headings: Float[Array, " k"]) -> Float[Array, "k m"]:
+    """Element-frame inputs (or Eq. (11) rows) back in the robot's input, per element: (k, m)."""
+    return jax.vmap(robot.input_from_element_frame)(u_elem, headings)
+
+
+def _group_rows(composer: Composer, agent_state, pos):
+    """Eq. (11) for every obstacle, group by group (each group's primitive evaluated once on
+    its stacked relative states), returned in ``element_positions`` order.
+
+    Returns ``V, h, active, G, rhs, lost``: (J,), (J,), (J,) bool, (J, m), (J,), () bool."""
+    robot = composer.robot
+    m = int(robot.input_dim)
     parts = []
     for grp in composer.groups:
         prim = grp.primitive
-        x = to_element_frame(agent_pos, _take_rows(pos, grp.index), grp.heading)  # (n, 2)
+        x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, grp.velocity)  # (n, d)
         V, us = prim.model.value_policy(x)
         a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
                               composer.sign)
-        a = rotate(grp.heading, a_loc)
-        ok = jnp.isfinite(a[:, 0]) & jnp.isfinite(a[:, 1]) & jnp.isfinite(b)
+        a = from_element_frame(robot, a_loc, grp.heading)
+        ok = jnp.isfinite(b)
+        for k in range(m):
+            ok = ok & jnp.isfinite(a[:, k])
         in_domain = jnp.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) <= prim.domain_radius - composer.domain_margin
         active = in_domain & ok
         parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
@@ -284,7 +372,7 @@ def _group_rows(composer: Composer, agent_pos, pos):
     if not parts:
         J = composer.n_obstacles
         z = jnp.zeros(J, jnp.float32)
-        return z, z, jnp.zeros(J, bool), jnp.zeros((J, 2), jnp.float32), jnp.ones(J, jnp.float32), \
+        return z, z, jnp.zeros(J, bool), jnp.zeros((J, m), jnp.float32), jnp.ones(J, jnp.float32), \
             jnp.zeros((), bool)
     order = np.concatenate([np.asarray(g.index, np.int64) for g in composer.groups])
     out = [jnp.concatenate(cols) if len(cols) > 1 else cols[0] for cols in zip(*parts)]
@@ -295,35 +383,67 @@ def _group_rows(composer: Composer, agent_pos, pos):
     return V, h, active, G, rhs, jnp.any(lost)
 
 
-def compose_step(composer: Composer, agent_pos: Float[ArrayLike, " 2"],
+def _pull_back_state(x: Float[Array, " n"], radius) -> Float[Array, " n"]:
+    """The relative state with its *position* moved onto ``|p| <= radius`` along its ray (MATH.md
+    section 6); heading or velocity coordinates are kept."""
+    if x.shape[-1] == 2:
+        return pull_back(x, radius)
+    return jnp.concatenate([pull_back(x[:2], radius), x[2:]])
+
+
+def _mat_vec(A: Float[Array, "m m"], v: Float[Array, "... m"]) -> Float[Array, "... m"]:
+    """``A v`` (batched over leading axes of ``v``) as multiply-adds (``m`` static and tiny)."""
+    m = A.shape[0]
+    return jnp.stack([sum(A[i, k] * v[..., k] for k in range(m)) for i in range(m)], -1)
+
+
+def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
                  element_positions: Float[ArrayLike, "J 2"],
                  goal_position: Float[ArrayLike, " 2"] | None = None
-                 ) -> tuple[Float[Array, " 2"], ComposeInfo]:
-    """One step of the composed controller, Eq. (12) of MATH.md. Pure: jit and vmap it.
+                 ) -> tuple[Float[Array, " m"], ComposeInfo]:
+    """One step of the composed controller, Eq. (12) of MATH.md in the robot's input space
+    (section 8). Pure: jit and vmap it.
 
     Args:
         composer: from :func:`make_composer`.
-        agent_pos: (2,) agent position (world).
+        agent_state: (n,) the agent's world state, ``n = composer.robot.state_dim``: its position
+            for the single integrator, ``(x, y, theta)`` for the unicycle, ``(x, y, vx, vy)``
+            for the double integrator.
         element_positions: (J, 2) obstacle positions (world), in the scene's order.
         goal_position: (2,) optional; defaults to ``composer.goal_position``.
 
     Returns:
-        ``u`` (2,) with ``|u| <= u_max``, and a :class:`ComposeInfo`.
+        ``u`` (m,) in the robot's input with ``u^T R u <= u_max^2``, and a :class:`ComposeInfo`.
+
+    Raises:
+        ValueError: (at trace time) ``agent_state`` is not of shape ``(robot.state_dim,)``.
     """
-    agent_pos = jnp.asarray(agent_pos, jnp.float32)
+    robot = composer.robot
+    agent_state = jnp.asarray(agent_state, jnp.float32)
+    n = int(robot.state_dim)
+    if agent_state.shape != (n,):
+        raise ValueError(f"agent_state: robot {robot.name!r} has a world state of shape ({n},) "
+                         f"(got shape {agent_state.shape})")
     pos = jnp.asarray(element_positions, jnp.float32).reshape(composer.n_obstacles, 2)
-    V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_pos, pos)
+    V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_state, pos)
     gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
-    xg = to_element_frame(agent_pos, gp, composer.goal_heading)
-    xg = pull_back(xg, composer.pullback * composer.goal.domain_radius)
-    u_goal = rotate(composer.goal_heading, composer.goal.model.value_policy(xg[None])[1][0])
-    u_goal = jnp.where(jnp.isfinite(u_goal[0]) & jnp.isfinite(u_goal[1]), u_goal, 0.0)
-    sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
+    xg = robot.relative_state(agent_state, gp, composer.goal_heading, composer.goal_velocity)
+    xg = _pull_back_state(xg, composer.pullback * composer.goal.domain_radius)
+    u_goal = robot.input_from_element_frame(composer.goal.model.value_policy(xg[None])[1][0], composer.goal_heading)
+    finite = jnp.isfinite(u_goal[0])
+    for k in range(1, u_goal.shape[0]):
+        finite = finite & jnp.isfinite(u_goal[k])
+    u_goal = jnp.where(finite, u_goal, 0.0)
+    if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
+        w = qcqp.solve(_mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G), rhs, composer.u_max)
+        sol = w._replace(u=_mat_vec(composer.unscale, w.u))
+    else:
+        sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,
     # obstacle or goal position, or a model output that is non-finite inside its trusted
     # disc, leaves rows out of the QP (and a non-finite u_g is read as 0): ``feasible`` is
     # then False. With a NaN agent position every row is out and u = 0.
-    inputs_ok = jnp.all(jnp.isfinite(agent_pos)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
+    inputs_ok = jnp.all(jnp.isfinite(agent_state)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
     info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
                        feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation)
     return sol.u, info

@@ -5,13 +5,29 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax.checks import check_pair
+from hjb_jax.element.robots import SingleIntegrator
 from hjb_jax.models.base import ValueModel
 from hjb_jax.primitive.core import Primitive
 
 __all__ = ["ElementSpec"]
+
+
+def _drift_reads_velocity(robot) -> bool:
+    """Whether ``robot.f(x, v_elem)`` depends on the element's velocity (checked on two states)."""
+    if type(robot) is SingleIntegrator:  # f = -v_elem (the common case, without the eager evaluations)
+        return True
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        x = jnp.asarray(rng.normal(size=int(robot.state_dim)), jnp.float32)
+        f0 = np.asarray(robot.f(x, jnp.zeros(2, jnp.float32)))
+        f1 = np.asarray(robot.f(x, jnp.asarray([0.7, -0.4], jnp.float32)))
+        if not np.array_equal(f0, f1):
+            return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -24,7 +40,10 @@ class ElementSpec:
         heading: ``theta_j`` in radians: the primitive's frame in the world.
         velocity: (2,) constant world-frame velocity. It must equal
             ``Rot(theta_j) primitive.velocity`` within ``tol`` (a primitive is used
-            only with the motion it was trained on, MATH.md section 6).
+            only with the motion it was trained on, MATH.md section 6), unless the
+            primitive's robot has a drift that does not read the element's velocity (the
+            double integrator: static and moving elements are one task in its relative
+            coordinates, MATH.md section 8); the velocity then only enters its relative state.
         role: ``"goal"`` or ``"obstacle"``.
         c: optional CBF rate of this obstacle (overrides the composer's ``c``).
         name: label used in error messages.
@@ -61,6 +80,8 @@ class ElementSpec:
         object.__setattr__(self, "position", tuple(pos.tolist()))
         object.__setattr__(self, "velocity", tuple(vel.tolist()))
         object.__setattr__(self, "heading", th)
+        if not _drift_reads_velocity(getattr(self.primitive, "robot", SingleIntegrator())):
+            return
         trained = np.round(np.asarray(self.primitive.velocity, dtype=float), 6)
         c, s = math.cos(th), math.sin(th)
         local = np.array([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])  # Rot^T v

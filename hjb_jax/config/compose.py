@@ -9,15 +9,27 @@ from hjb_jax.scenarios.street import StreetCrossing, validate_street_crossing
 
 
 @dataclass
+class RobotConfig:
+    """The agent's robot (``hjb_jax.element.robots.robot_from_name``): ``robot=single_integrator``
+    (default), ``robot=unicycle`` (with ``robot.r_omega``, the turning cost, > 0) or
+    ``robot=double_integrator``."""
+
+    name: str = "single_integrator"
+    r_omega: float = 0.1
+
+
+@dataclass
 class ComposeConfig:
     """Every key of ``hjb-compose`` (Hydra structured config: unknown keys fail).
 
     ``p``, ``c``, ``V_min``, ``domain_margin`` and ``pullback`` configure the learned
     composer (:func:`hjb_jax.compose.composer.make_composer`); ``c`` is also the oracle's CBF
-    rate and ``oracle_margin`` its distance margin beyond the agent radius.
+    rate and ``oracle_margin`` its distance margin beyond the agent radius. ``robot`` is the
+    agent's robot; learned primitives must have been trained for it.
     """
 
     scenario: StreetCrossing = field(default_factory=StreetCrossing)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     goal: str | None = None
     obstacle: str | None = None
     library: str | None = None  # with it, goal and obstacle are primitive names in this library
@@ -61,4 +73,15 @@ def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
     if not 0.0 < check_finite("pullback", cfg.pullback) <= 1.0:
         raise ConfigError(f"pullback must be in (0, 1] (got {cfg.pullback})")
     validate_street_crossing(cfg.scenario)
+    robot = build_robot(cfg)
+    if cfg.controller == "exact" and robot.name != "single_integrator":
+        raise ConfigError(f"controller=exact needs robot=single_integrator (the closed forms of MATH.md "
+                          f"section 4 are the single integrator's; got robot={robot.name})")
     return cfg
+
+
+def build_robot(cfg: ComposeConfig):
+    """The :class:`hjb_jax.element.robots.Robot` of ``cfg.robot`` (ConfigError naming the field)."""
+    from hjb_jax.element.robots import robot_from_name
+
+    return robot_from_name(cfg.robot.name, r_omega=cfg.robot.r_omega)

@@ -1,4 +1,8 @@
-"""Figures of a street-crossing episode: snapshots with the composed safety value, and a GIF."""
+"""Figures of a street-crossing episode: snapshots with the composed safety value, and a GIF.
+
+The agent is drawn as a disc with, for the unicycle, an arrow along its heading and, for the
+double integrator, an arrow along its velocity (``scene.robot`` says which; the episode's
+``agent`` holds world states)."""
 
 from __future__ import annotations
 
@@ -7,14 +11,17 @@ import math
 from hjb_jax.scenarios.street import StreetCrossing
 
 
-def _safety_field(controller, cars, xs, ys):
-    """min over active obstacles of h_j on a grid (NaN where none is active)."""
+def _safety_field(controller, cars, xs, ys, rest=()):
+    """min over active obstacles of h_j on a grid of positions (NaN where none is active); the
+    other coordinates of the agent's state (heading, velocity) are held at ``rest``."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     X, Y = np.meshgrid(xs, ys)
-    pts = jnp.asarray(np.stack([X.ravel(), Y.ravel()], -1), jnp.float32)
+    rest = np.asarray(rest, float).reshape(-1)
+    cols = [X.ravel(), Y.ravel()] + [np.full(X.size, r) for r in rest]
+    pts = jnp.asarray(np.stack(cols, -1), jnp.float32)
     h, act = jax.jit(jax.vmap(lambda a, e: controller.step(a, e)[1][1:3], in_axes=(0, None)))(
         pts, jnp.asarray(cars))
     h = np.where(np.asarray(act), np.asarray(h), np.inf).min(-1)
@@ -27,6 +34,33 @@ def _car_outline(scene, pos, heading):
     o = np.asarray(scene.car_shape.outline())
     c, s = math.cos(heading), math.sin(heading)
     return o @ np.array([[c, s], [-s, c]]) + pos
+
+
+def _agent_arrow(scene, state):
+    """``(dx, dy)`` of the agent's arrow (length 0.8 along the unicycle's heading; the double
+    integrator's velocity, 0.8 s of it), or None for a robot with neither."""
+    import numpy as np
+
+    state = np.asarray(state, float)
+    name = getattr(scene.robot, "name", "single_integrator")
+    if name == "unicycle":
+        return 0.8 * np.array([math.cos(state[2]), math.sin(state[2])])
+    if name == "double_integrator":
+        return 0.8 * state[2:4]
+    return None
+
+
+def _draw_arrow(ax, scene, state):
+    """An arrow patch for the agent (or None)."""
+    import numpy as np
+    from matplotlib.patches import FancyArrow
+
+    d = _agent_arrow(scene, state)
+    if d is None:
+        return None
+    p = np.asarray(state, float)[:2]
+    return ax.add_patch(FancyArrow(p[0], p[1], d[0], d[1], width=0.06, head_width=0.3, head_length=0.25,
+                                   length_includes_head=True, color="tab:red", zorder=6))
 
 
 def _setup_axes(ax, scene, cfg: StreetCrossing):
@@ -62,7 +96,8 @@ def scene_snapshot(out_file, scene, cfg: StreetCrossing, ep, k: int, controller=
     if controller is not None:
         x0, x1 = ax.get_xlim()
         y0, y1 = ax.get_ylim()
-        X, Y, H = _safety_field(controller, cars, np.linspace(x0, x1, 121), np.linspace(y0, y1, 71))
+        X, Y, H = _safety_field(controller, cars, np.linspace(x0, x1, 121), np.linspace(y0, y1, 71),
+                                rest=np.asarray(ep.agent[k])[2:])
         if np.isfinite(H).any():
             cs = ax.contourf(X, Y, H, levels=16, cmap="magma", alpha=0.45, zorder=1)
             if np.nanmin(H) < 0.0 < np.nanmax(H):
@@ -71,10 +106,11 @@ def scene_snapshot(out_file, scene, cfg: StreetCrossing, ep, k: int, controller=
     for j in range(cars.shape[0]):
         ax.add_patch(MPoly(_car_outline(scene, cars[j], float(scene.headings[j])), closed=True,
                            fc="tab:blue", ec="k", alpha=0.8, zorder=3))
-    trail = np.asarray(ep.agent[: k + 1])
+    trail = np.asarray(ep.agent[: k + 1])[:, :2]
     ax.plot(trail[:, 0], trail[:, 1], "-", color="tab:orange", lw=1.5, zorder=4)
     ax.add_patch(MCircle(trail[-1], max(float(scene.agent_radius), 0.1), fc="tab:orange", ec="k",
                          zorder=5))
+    _draw_arrow(ax, scene, np.asarray(ep.agent[k]))
     ax.set_title(title or f"step {k} (t = {k * float(scene.dt):.1f} s)")
     fig.tight_layout()
     fig.savefig(str(out_file), dpi=110)
@@ -97,12 +133,14 @@ def scene_animation(out_file, scene, cfg: StreetCrossing, ep, last: int, stride:
     J = scene.n_cars
     heads = np.asarray(scene.headings)
     cars = np.asarray(ep.cars)
-    agent = np.asarray(ep.agent)
+    states = np.asarray(ep.agent)
+    agent = states[:, :2]
     patches = [ax.add_patch(MPoly(_car_outline(scene, cars[0, j], heads[j]), closed=True,
                                   fc="tab:blue", ec="k", alpha=0.8, zorder=3)) for j in range(J)]
     (line,) = ax.plot([], [], "-", color="tab:orange", lw=1.5, zorder=4)
     dot = ax.add_patch(MCircle(agent[0], max(float(scene.agent_radius), 0.1), fc="tab:orange",
                                ec="k", zorder=5))
+    arrow = [_draw_arrow(ax, scene, states[0])]
     ttl = ax.set_title("")
     frames = list(range(0, last + 1, stride))
     if frames[-1] != last:
@@ -113,8 +151,11 @@ def scene_animation(out_file, scene, cfg: StreetCrossing, ep, last: int, stride:
             patches[j].set_xy(_car_outline(scene, cars[k, j], heads[j]))
         line.set_data(agent[: k + 1, 0], agent[: k + 1, 1])
         dot.set_center(agent[k])
+        if arrow[0] is not None:
+            arrow[0].remove()
+            arrow[0] = _draw_arrow(ax, scene, states[k])
         ttl.set_text(f"{title}  t = {k * float(scene.dt):.1f} s")
-        return [*patches, line, dot, ttl]
+        return [*patches, line, dot, ttl] + [a for a in arrow if a is not None]
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     fps = max(1, round(1.0 / (float(scene.dt) * stride)))

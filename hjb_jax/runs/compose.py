@@ -12,7 +12,7 @@ import numpy as np
 
 from hjb_jax import scenarios as S
 from hjb_jax.checks import ConfigError
-from hjb_jax.config.compose import ComposeConfig, validate_compose
+from hjb_jax.config.compose import ComposeConfig, build_robot, validate_compose
 from hjb_jax.config.schema import to_dict
 from hjb_jax.plotting.scene import scene_animation, scene_snapshot
 
@@ -27,6 +27,9 @@ def build_controller(cfg: ComposeConfig, scene):
     MATH.md section 4 (Eq. (9) for the cars at the scene's speed, Eq. (8) for the goal square,
     both with ``q = exact_q`` and no discount): it separates what learning loses from what the
     composition itself can do.
+
+    The agent is ``scene.robot``; learned primitives must have been trained for it (a
+    ConfigError naming ``robot`` otherwise).
     """
     if cfg.controller == "oracle":
         from hjb_jax.compose.oracle import make_oracle
@@ -39,12 +42,25 @@ def build_controller(cfg: ComposeConfig, scene):
         goal, car = _exact_primitives(cfg)
     else:
         goal, car = _learned_primitives(cfg)
+        _check_robot(scene.robot, {"goal": goal, "obstacle": car})
     try:
         specs = element_specs(scene, goal, car)
         return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
                              domain_margin=cfg.domain_margin, pullback=cfg.pullback)
     except ValueError as e:
         raise ConfigError(f"obstacle={cfg.obstacle}: {e}") from None
+
+
+def _check_robot(robot, prims: dict) -> None:
+    from hjb_jax.element.robots import robot_to_dict
+
+    want = robot_to_dict(robot)
+    for key, prim in prims.items():
+        got = robot_to_dict(prim.robot)
+        if got != want:
+            opts = "".join(f" robot.{k}={v:g}" for k, v in got["options"].items())
+            raise ConfigError(f"robot={want['name']}: the {key} primitive was trained for robot={got['name']}{opts} "
+                              f"(state_dim {got['state_dim']}); set robot= to match, or train primitives for this robot")
 
 
 def _learned_primitives(cfg: ComposeConfig):
@@ -79,7 +95,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     validate_compose(cfg)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scene = S.street_scene(cfg.scenario)
+    scene = S.street_scene(cfg.scenario, build_robot(cfg))
     controller = build_controller(cfg, scene)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.episodes)
     t0 = time.perf_counter()
@@ -89,7 +105,8 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     timing = S.time_step_us(controller, scene.start, ep.cars[0, 0], n=cfg.timing_calls)
     metrics.update({
         "solve_us_median": timing["p50"], "solve_us_p99": timing["p99"],
-        "n_obstacles": int(scene.n_cars), "controller": cfg.controller, "seed": int(cfg.seed),
+        "n_obstacles": int(scene.n_cars), "controller": cfg.controller, "robot": scene.robot.name,
+        "seed": int(cfg.seed),
         "rollout_seconds": rollout_s, "device": str(jax.devices()[0]),
     })
     if cfg.controller in ("learned", "exact"):
@@ -104,7 +121,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
         e0 = jax.tree.map(lambda a: np.asarray(a[0]), ep)
         last = int(e0.steps)
         status = {0: "timeout", 1: "success", 2: "collision"}[int(e0.status)]
-        name = f"{cfg.controller}, seed {cfg.seed} episode 0 ({status})"
+        name = f"{cfg.controller} ({scene.robot.name}), seed {cfg.seed} episode 0 ({status})"
         if cfg.figures:
             for k in sorted({*(s for s in SNAPSHOT_STEPS if s <= last), last}):
                 f = out / f"snapshot_{k:03d}.png"

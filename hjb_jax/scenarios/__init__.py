@@ -5,7 +5,7 @@ Layer 6: imports ``element`` and ``compose``.
 """
 
 from hjb_jax.scenarios.metrics import cbf_violations, episode_metrics
-from hjb_jax.scenarios.rollout import Episode, rollout, rollout_batch
+from hjb_jax.scenarios.rollout import Episode, advance, rollout, rollout_batch
 from hjb_jax.scenarios.street import (
                                       COLLISION,
                                       RUNNING,
@@ -16,11 +16,12 @@ from hjb_jax.scenarios.street import (
                                       clearance,
                                       element_specs,
                                       initial_cars,
+                                      start_state,
                                       street_scene,
                                       validate_street_crossing,
 )
 from hjb_jax.scenarios.timing import time_step_us
 
-__all__ = ["COLLISION", "RUNNING", "SUCCESS", "Episode", "Scene", "StreetCrossing", "car_positions", "cbf_violations",
-           "clearance", "element_specs", "episode_metrics", "initial_cars", "rollout", "rollout_batch",
-           "street_scene", "time_step_us", "validate_street_crossing"]
+__all__ = ["COLLISION", "RUNNING", "SUCCESS", "Episode", "Scene", "StreetCrossing", "advance", "car_positions",
+           "cbf_violations", "clearance", "element_specs", "episode_metrics", "initial_cars", "rollout", "rollout_batch",
+           "start_state", "street_scene", "time_step_us", "validate_street_crossing"]

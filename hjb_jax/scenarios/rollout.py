@@ -9,18 +9,21 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from hjb_jax.element.robots import Robot, SingleIntegrator
 from hjb_jax.scenarios.street import COLLISION, RUNNING, SUCCESS, Scene, car_positions, clearance, initial_cars
 
-__all__ = ["Episode", "rollout", "rollout_batch"]
+__all__ = ["Episode", "advance", "rollout", "rollout_batch"]
 
 
 class Episode(NamedTuple):
     """One closed-loop episode (leading axis: seeds, under :func:`rollout_batch`).
 
     Attributes:
-        agent: (T+1, 2) agent positions (frozen after termination).
+        agent: (T+1, n) agent world states (``scene.robot.state_dim``: positions for the single
+            integrator, ``(x, y, theta)`` for the unicycle, ``(x, y, vx, vy)`` for the double
+            integrator; frozen after termination).
         cars: (T+1, J, 2) true car positions.
-        u: (T, 2) inputs (0 after termination).
+        u: (T, m) inputs in the robot's input (0 after termination).
         h: (T, J) the controller's own safety values ``h_j`` at step k.
         active: (T, J) the controller's active obstacles at step k.
         feasible: (T,) QP feasibility at step k.
@@ -30,9 +33,9 @@ class Episode(NamedTuple):
         steps: () steps taken until termination (T on timeout).
     """
 
-    agent: Float[Array, "T1 2"]
+    agent: Float[Array, "T1 n"]
     cars: Float[Array, "T1 J 2"]
-    u: Float[Array, "T 2"]
+    u: Float[Array, "T m"]
     h: Float[Array, "T J"]
     active: Bool[Array, "T J"]
     feasible: Bool[Array, " T"]
@@ -42,33 +45,44 @@ class Episode(NamedTuple):
     steps: Int[Array, ""]
 
 
+def advance(robot: Robot, state: Float[Array, " n"], u: Float[Array, " m"], dt) -> Float[Array, " n"]:
+    """The agent's world state after one zero-order-hold step: ``robot.world_integrate`` (RK4),
+    or for the single integrator the exact ``state + dt u`` (RK4 is exact there too, but
+    rounds differently; this keeps its episodes those of the planar simulator)."""
+    if type(robot) is SingleIntegrator:
+        return state + dt * u
+    return robot.world_integrate(state, u, dt)
+
+
 def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
     """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
 
-    The controller sees the agent position and the cars' current positions only.
-    The agent moves exactly (single integrator, zero-order hold); a collision or
-    reaching the goal square (agent centre inside) ends the episode, a collision
-    taking precedence when both happen in the same step.
+    The controller sees the agent's world state and the cars' current positions only.
+    The agent moves by its robot's true world dynamics (:func:`advance`, zero-order hold);
+    a collision or reaching the goal square (agent centre inside) ends the episode, a
+    collision taking precedence when both happen in the same step.
     """
     cars0 = initial_cars(scene, key)
     dt = scene.dt
+    robot = scene.robot
 
     def body(carry, k):
-        pos, status, steps = carry
+        state, status, steps = carry
         t = k.astype(jnp.float32) * dt
         cars = car_positions(scene, cars0, t)
-        u, info = controller.step(pos, cars)
+        u, info = controller.step(state, cars)
         running = status == RUNNING
         u = jnp.where(running, u, 0.0)
-        new_pos = pos + dt * u
+        new_state = jnp.where(running, advance(robot, state, u, dt), state)
+        new_pos = robot.position(new_state)
         cars_next = car_positions(scene, cars0, t + dt)
         clear = clearance(scene, new_pos, cars_next)
         reached = scene.goal_shape.sdf(new_pos - scene.goal_position) <= 0.0
         outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
         new_status = jnp.where(running, outcome, status)
         steps = jnp.where(running, k + 1, steps)
-        rec = (new_pos, cars_next, u, info.h, info.active, info.feasible, clear, running)
-        return (new_pos, new_status, steps), rec
+        rec = (new_state, cars_next, u, info.h, info.active, info.feasible, clear, running)
+        return (new_state, new_status, steps), rec
 
     init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
     (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
@@ -77,7 +91,7 @@ def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
         agent=jnp.concatenate([scene.start[None], pos]),
         cars=jnp.concatenate([cars0[None], cars]),
         u=u, h=h, active=active, feasible=feas,
-        clearance=jnp.concatenate([clearance(scene, scene.start, cars0)[None], clear]),
+        clearance=jnp.concatenate([clearance(scene, robot.position(scene.start), cars0)[None], clear]),
         alive=alive, status=status, steps=steps)
 
 

@@ -1,12 +1,14 @@
 """The street crossing with two-way traffic: its settings, the world pytree and the traffic.
 
 A :class:`Scene` is a pytree of the true world: car geometry, poses and
-constant velocities, the goal, the agent (a disc of radius ``agent_radius``,
-single integrator, ``|u| <= u_max``). The simulator moves the cars with their
-true velocities; a controller only ever sees the agent's position and the
-cars' current positions (as a sensor would give them), through
+constant velocities, the goal, the agent (a disc of radius ``agent_radius``, with the
+dynamics of ``scene.robot``: the single integrator by default, or the unicycle or the
+double integrator of ``hjb_jax.element.robots``; input bound ``u^T R u <= u_max^2``).
+The simulator moves the cars with their true velocities; a controller only ever sees
+the agent's world state and the cars' current positions (as a sensor would give them),
+through
 
-    controller.step(agent_pos (2,), car_positions (J, 2)) -> (u (2,), ComposeInfo)
+    controller.step(agent_state (n,), car_positions (J, 2)) -> (u (m,), ComposeInfo)
 
 which both :class:`hjb_jax.compose.composer.Composer` (learned, model-free) and
 :class:`hjb_jax.compose.oracle.Oracle` (model-based) implement
@@ -20,6 +22,9 @@ between them. Each lane holds ``cars_per_lane`` cars
 ``car_gap`` apart on a street of length ``cars_per_lane * car_gap`` that wraps
 around (x in [-L/2, L/2)), so traffic is continuous; each seed draws a phase
 per lane and a jitter per car.
+
+The agent's start state: the unicycle starts facing ``start_heading`` (default: facing the
+goal), the double integrator starts at rest.
 """
 
 from __future__ import annotations
@@ -37,9 +42,10 @@ from hjb_jax.checks import ConfigError, check_nonneg, check_pair, check_positive
 from hjb_jax.compose.frames import to_element_frame
 from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.geometry import Rectangle
+from hjb_jax.element.robots import Robot, SingleIntegrator
 
 __all__ = ["COLLISION", "RUNNING", "SUCCESS", "Scene", "StreetCrossing", "car_positions", "clearance",
-           "element_specs", "initial_cars", "street_scene", "validate_street_crossing"]
+           "element_specs", "initial_cars", "start_state", "street_scene", "validate_street_crossing"]
 
 RUNNING, SUCCESS, COLLISION = 0, 1, 2
 
@@ -59,6 +65,8 @@ class StreetCrossing:
             per seed (on top of a U(0, car_gap) phase per lane).
         car_size: [width (along the lane), height].
         start: agent start position.
+        start_heading: the unicycle's starting heading in radians; ``None`` (default): facing
+            the goal. Only the unicycle reads it (the double integrator starts at rest).
         goal: goal square centre.
         goal_size: [width, height] of the goal square.
         dt: control and simulation step.
@@ -75,6 +83,7 @@ class StreetCrossing:
     car_jitter: float = 1.0
     car_size: list = field(default_factory=lambda: [4.0, 2.0])
     start: list = field(default_factory=lambda: [0.0, 0.0])
+    start_heading: float | None = None
     goal: list = field(default_factory=lambda: [0.0, 10.0])
     goal_size: list = field(default_factory=lambda: [2.0, 2.0])
     dt: float = 0.1
@@ -114,6 +123,13 @@ def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> 
     check_positive(f"{prefix}goal_size[0]", gw)
     check_positive(f"{prefix}goal_size[1]", gh)
     check_pair(f"{prefix}start", cfg.start)
+    if cfg.start_heading is not None:
+        try:
+            ok = math.isfinite(float(cfg.start_heading))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"{prefix}start_heading must be a finite number or null (got {cfg.start_heading!r})")
     check_pair(f"{prefix}goal", cfg.goal)
     gap = check_positive(f"{prefix}car_gap", cfg.car_gap)
     jit = check_nonneg(f"{prefix}car_jitter", cfg.car_jitter)
@@ -136,7 +152,7 @@ class Scene(eqx.Module):
         car_shape: the car rectangle (car frame: x along its motion).
         goal_shape: the goal rectangle.
         goal_position: (2,).
-        start: (2,) agent start.
+        start: (n,) the agent's start world state (``robot.state_dim``).
         headings: (J,) car headings (0 for +x, pi for -x).
         velocities: (J, 2) true world velocities.
         base_positions: (J, 2) car positions before the per-seed phase and jitter.
@@ -144,13 +160,14 @@ class Scene(eqx.Module):
         direction: (J,) +1 / -1 per car.
         street_length: () wrap-around length L (cars live in x in [-L/2, L/2)).
         car_gap, car_jitter, dt, u_max, agent_radius: () scalars.
+        robot: the agent's robot (``hjb_jax.element.robots``; a pytree, its numbers traced).
         n_lanes, horizon: static ints.
     """
 
     car_shape: Rectangle
     goal_shape: Rectangle
     goal_position: Float[Array, " 2"]
-    start: Float[Array, " 2"]
+    start: Float[Array, " n"]
     headings: Float[Array, " J"]
     velocities: Float[Array, "J 2"]
     base_positions: Float[Array, "J 2"]
@@ -164,15 +181,34 @@ class Scene(eqx.Module):
     agent_radius: Float[Array, ""]
     n_lanes: int = eqx.field(static=True)
     horizon: int = eqx.field(static=True)
+    robot: Robot = eqx.field(default_factory=SingleIntegrator)
 
     @property
     def n_cars(self) -> int:
         return self.headings.shape[0]
 
 
-def street_scene(cfg: StreetCrossing) -> Scene:
-    """Build the :class:`Scene` of a validated :class:`StreetCrossing` (not jittable)."""
+def start_state(cfg: StreetCrossing, robot: Robot) -> np.ndarray:
+    """The agent's start world state for ``robot``, (robot.state_dim,): the start position, then
+    the heading (``cfg.start_heading``, default facing the goal) for the unicycle, or zero
+    velocity for the double integrator (any other coordinate starts at 0)."""
+    p = np.asarray(cfg.start, float)
+    rest = np.zeros(int(robot.state_dim) - 2)
+    periodic = [i - 2 for i, per in enumerate(robot.periodic) if i >= 2 and per]
+    if periodic:
+        g = np.asarray(cfg.goal, float)
+        th = math.atan2(g[1] - p[1], g[0] - p[0]) if cfg.start_heading is None else float(cfg.start_heading)
+        rest[periodic[0]] = math.remainder(th, 2 * math.pi)
+    return np.concatenate([p, rest])
+
+
+def street_scene(cfg: StreetCrossing, robot: Robot | None = None) -> Scene:
+    """Build the :class:`Scene` of a validated :class:`StreetCrossing` (not jittable) for
+    ``robot`` (default the single integrator)."""
     validate_street_crossing(cfg)
+    robot = SingleIntegrator() if robot is None else robot
+    if not isinstance(robot, Robot):
+        raise ConfigError(f"robot must be an hjb_jax.element.robots.Robot (got {type(robot).__name__})")
     n, L = int(cfg.cars_per_lane), float(cfg.cars_per_lane) * float(cfg.car_gap)
     heads, vels, base, lane, dirs = [], [], [], [], []
     for i, (y, d) in enumerate(zip(cfg.lane_y, cfg.lane_direction)):
@@ -185,12 +221,12 @@ def street_scene(cfg: StreetCrossing) -> Scene:
     f32 = jnp.float32
     return Scene(
         car_shape=Rectangle(*cfg.car_size), goal_shape=Rectangle(*cfg.goal_size),
-        goal_position=jnp.asarray(cfg.goal, f32), start=jnp.asarray(cfg.start, f32),
+        goal_position=jnp.asarray(cfg.goal, f32), start=jnp.asarray(start_state(cfg, robot), f32),
         headings=jnp.asarray(heads, f32), velocities=jnp.asarray(vels, f32),
         base_positions=jnp.asarray(base, f32), lane=jnp.asarray(lane, jnp.int32),
         direction=jnp.asarray(dirs, f32), street_length=f32(L), car_gap=f32(cfg.car_gap),
         car_jitter=f32(cfg.car_jitter), dt=f32(cfg.dt), u_max=f32(cfg.u_max),
-        agent_radius=f32(cfg.agent_radius), n_lanes=len(cfg.lane_y), horizon=int(cfg.horizon))
+        agent_radius=f32(cfg.agent_radius), n_lanes=len(cfg.lane_y), horizon=int(cfg.horizon), robot=robot)
 
 
 def element_specs(scene: Scene, goal_primitive, car_primitive) -> list[ElementSpec]:
@@ -230,8 +266,8 @@ def car_positions(scene: Scene, cars0: Float[Array, "J 2"], t) -> Float[Array, "
 
 
 def clearance(scene: Scene, agent_pos: Float[Array, " 2"], cars: Float[Array, "J 2"]) -> Float[Array, ""]:
-    """Gap between the agent's disc and the nearest car, ``min_j sdf_j - agent_radius``
-    (<= 0: collision)."""
+    """Gap between the agent's disc (centre ``agent_pos``, (2,): the position of its world
+    state) and the nearest car, ``min_j sdf_j - agent_radius`` (<= 0: collision)."""
     x = to_element_frame(agent_pos, cars, scene.headings)
     return jnp.min(scene.car_shape.sdf(x)) - scene.agent_radius
 

@@ -3,6 +3,7 @@
 defaults:
   - compose_schema
   - scenario: street_crossing
+  - robot: single_integrator   # | unicycle (robot.r_omega=0.1) | double_integrator
   - _self_
 
 goal: null        # goal primitive directory (hjb-train element=goal ...)

@@ -10,6 +10,7 @@ car_gap: 10.0
 car_jitter: 1.0
 car_size: [4.0, 2.0]
 start: [0.0, 0.0]
+start_heading: null   # the unicycle's start heading (rad); null: facing the goal
 goal: [0.0, 10.0]
 goal_size: [2.0, 2.0]
 dt: 0.1
