@@ -286,5 +286,5 @@ def test_start_heading_and_run_compose_for_the_unicycle(tmp_path):
     assert m["robot"] == "unicycle" and m["collision_rate"] == 0.0
     assert {"snapshot_000.png", "snapshot_050.png", "episode.gif"} <= {p.name for p in tmp_path.iterdir()}
     prim = exact_primitive(Rectangle(2.0, 2.0), kind="goal")
-    with pytest.raises(ConfigError, match=r"robot=unicycle: the goal primitive was trained for robot=single_integrator"):
+    with pytest.raises(ConfigError, match=r"robot=unicycle: the goal primitive was trained for robot=single_int"):
         _check_robot(Unicycle(0.2), {"goal": prim})

@@ -2,12 +2,18 @@
 
     hjb-compose goal=DIR obstacle=DIR [library=LIB] [controller=learned|exact|oracle] [episodes=100] [seed=0]
                 [p=..] [c=..] [V_min=..] [scenario=street_crossing] [scenario.car_speed=..]
-                [out_dir=DIR]
+                [robot=single_integrator|unicycle|double_integrator] [robot.r_omega=0.1]
+                [scenario.start_heading=RAD] [out_dir=DIR]
+
+``robot`` is the agent's robot (the single integrator by default); learned primitives must
+have been trained for it. The unicycle starts facing ``scenario.start_heading`` (default:
+facing the goal), the double integrator at rest; ``controller=oracle`` works for all three.
 
 Writes to ``out_dir``: ``metrics.json`` (success/collision/timeout rates, clearances,
 CBF and feasibility statistics, the jitted step's median time), ``config.json``,
 ``snapshot_XXX.png`` at steps 0, 50, 100, 150, 200 and the last step of episode 0
-(with the contours of the composed safety value ``min_j h_j``), and ``episode.gif``.
+(with the contours of the composed safety value ``min_j h_j``, and an arrow along the
+unicycle's heading or the double integrator's velocity), and ``episode.gif``.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ def _task(cfg_dict):
 
     cfg = from_dict(ComposeConfig, cfg_dict)
     m = run_compose(cfg, resolved=cfg_dict)
-    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
+    keys = ("robot", "episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
             "mean_steps_to_goal", "cbf_violation_rate", "infeasible_rate", "solve_us_median",
             "wall_seconds")
     print(json.dumps({k: m[k] for k in keys}))

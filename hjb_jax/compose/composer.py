@@ -74,15 +74,15 @@ class ObstacleGroup(eqx.Module):
     Attributes:
         primitive: the shared primitive.
         heading: (n,) headings ``theta_j``.
-        velocity: (n, 2) world velocities ``v_j`` (read only by robots whose relative state
-            holds a velocity).
+        velocity: (n, 2) world velocities ``v_j``, or None for a robot whose relative state does
+            not read them (the single integrator, the unicycle: one argument fewer per call).
         c: (n,) CBF rates.
         index: static positions of these obstacles in ``element_positions``.
     """
 
     primitive: Primitive
     heading: Float[Array, " n"]
-    velocity: Float[Array, "n 2"]
+    velocity: Float[Array, "n 2"] | None
     c: Float[Array, " n"]
     index: tuple[int, ...] = eqx.field(static=True)
 
@@ -95,15 +95,16 @@ class Composer(eqx.Module):
         goal: goal primitive.
         goal_position: (2,) goal position (default for :func:`compose_step`).
         goal_heading: () goal heading.
-        goal_velocity: (2,) goal world velocity.
+        goal_velocity: (2,) goal world velocity (None where the relative state does not read it).
         groups: obstacle groups (one per distinct primitive).
         p: () sharpening exponent, ``0 < p <= 1`` (the paper's ``q``).
         V_min: () safety level, ``h = V^p - V_min``.
         u_max: () input bound of Eq. (12).
         domain_margin: () an obstacle is active iff ``|x_j| <= domain_radius - domain_margin``.
         pullback: () fraction of the goal's domain radius onto which the goal state is pulled.
-        scale: (m, m) ``L^T`` with ``R = L L^T`` (``w = scale @ u``: ``robot.scale_input``).
-        unscale: (m, m) its inverse (``u = unscale @ w``: ``robot.unscale_input``).
+        scale: (m, m) ``L^T`` with ``R = L L^T`` (``w = scale @ u``: ``robot.scale_input``);
+            None when ``scaled`` is False.
+        unscale: (m, m) its inverse (``u = unscale @ w``: ``robot.unscale_input``); None likewise.
         n_obstacles: static number of obstacles ``J``.
         v_floor: static floor on ``V`` inside Eq. (11) (keeps ``V^{1-p}``, ``V^p`` finite).
         sign: static +1 (Eq. (11), corrected) or -1 (the paper's printed sign, for tests only).
@@ -115,15 +116,15 @@ class Composer(eqx.Module):
     goal: Primitive
     goal_position: Float[Array, " 2"]
     goal_heading: Float[Array, ""]
-    goal_velocity: Float[Array, " 2"]
+    goal_velocity: Float[Array, " 2"] | None
     groups: tuple[ObstacleGroup, ...]
     p: Float[Array, ""]
     V_min: Float[Array, ""]
     u_max: Float[Array, ""]
     domain_margin: Float[Array, ""]
     pullback: Float[Array, ""]
-    scale: Float[Array, "m m"]
-    unscale: Float[Array, "m m"]
+    scale: Float[Array, "m m"] | None
+    unscale: Float[Array, "m m"] | None
     n_obstacles: int = eqx.field(static=True)
     v_floor: float = eqx.field(static=True, default=1e-6)
     sign: int = eqx.field(static=True, default=1)
@@ -245,21 +246,32 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
     for j, e in enumerate(obstacles):
         by_prim.setdefault(id(e.primitive), []).append(j)
     f32 = jnp.float32
+    reads_vel = _relative_state_reads_velocity(robot)
     groups = tuple(
         ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
                       heading=jnp.asarray([obstacles[j].heading for j in idx], f32),
-                      velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2),
+                      velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2)
+                      if reads_vel else None,
                       c=jnp.asarray(cs[idx], f32), index=tuple(idx))
         for idx in by_prim.values())
     scaled = type(robot).R is not Robot.R
     eye = jnp.eye(int(robot.input_dim), dtype=f32)
-    scale = jax.vmap(robot.scale_input, out_axes=1)(eye) if scaled else eye  # columns: images of e_i
-    unscale = jax.vmap(robot.unscale_input, out_axes=1)(eye) if scaled else eye
+    scale = jnp.asarray(jax.vmap(robot.scale_input, out_axes=1)(eye), f32) if scaled else None  # columns: images of e_i
+    unscale = jnp.asarray(jax.vmap(robot.unscale_input, out_axes=1)(eye), f32) if scaled else None
     return Composer(robot=robot, goal=_deployable(g.primitive), goal_position=jnp.asarray(g.position, f32),
-                    goal_heading=f32(g.heading), goal_velocity=jnp.asarray(g.velocity, f32), groups=groups,
-                    p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
-                    pullback=f32(pullback), scale=jnp.asarray(scale, f32), unscale=jnp.asarray(unscale, f32),
+                    goal_heading=f32(g.heading), goal_velocity=jnp.asarray(g.velocity, f32) if reads_vel else None,
+                    groups=groups, p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
+                    pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled))
+
+
+def _relative_state_reads_velocity(robot: Robot) -> bool:
+    """Whether ``robot.relative_state`` depends on the element's world velocity (two probes)."""
+    s = jnp.arange(1.0, 1.0 + int(robot.state_dim), dtype=jnp.float32) * 0.37
+    p, th = jnp.asarray([0.3, -0.2], jnp.float32), jnp.float32(0.4)
+    a = np.asarray(robot.relative_state(s, p, th, jnp.zeros(2, jnp.float32)))
+    b = np.asarray(robot.relative_state(s, p, th, jnp.asarray([0.7, -0.5], jnp.float32)))
+    return not np.array_equal(a, b)
 
 
 def _robot_label(robot: Robot) -> str:
@@ -357,7 +369,8 @@ def _group_rows(composer: Composer, agent_state, pos):
     parts = []
     for grp in composer.groups:
         prim = grp.primitive
-        x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, grp.velocity)  # (n, d)
+        vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
+        x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, vel)  # (n, d)
         V, us = prim.model.value_policy(x)
         a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
                               composer.sign)
@@ -427,7 +440,8 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     pos = jnp.asarray(element_positions, jnp.float32).reshape(composer.n_obstacles, 2)
     V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_state, pos)
     gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
-    xg = robot.relative_state(agent_state, gp, composer.goal_heading, composer.goal_velocity)
+    gv = jnp.zeros(2, jnp.float32) if composer.goal_velocity is None else composer.goal_velocity
+    xg = robot.relative_state(agent_state, gp, composer.goal_heading, gv)
     xg = _pull_back_state(xg, composer.pullback * composer.goal.domain_radius)
     u_goal = robot.input_from_element_frame(composer.goal.model.value_policy(xg[None])[1][0], composer.goal_heading)
     finite = jnp.isfinite(u_goal[0])

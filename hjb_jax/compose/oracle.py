@@ -81,9 +81,9 @@ class Oracle(eqx.Module):
         u_max: () input bound, ``u^T R u <= u_max^2``.
         sensing_radius: () obstacles farther than this (centre distance) are ignored.
         robot: the agent's robot (its true dynamics).
-        lookahead: () the unicycle's look-ahead distance ``l`` (unused by the others).
-        speed: () the double integrator's nominal cruise speed (unused by the others).
-        gain: () the double integrator's nominal velocity-tracking gain (unused by the others).
+        lookahead: () the unicycle's look-ahead distance ``l`` (None for the others).
+        speed: () the double integrator's nominal cruise speed (None for the others).
+        gain: () the double integrator's nominal velocity-tracking gain (None for the others).
     """
 
     shape: eqx.Module
@@ -95,9 +95,9 @@ class Oracle(eqx.Module):
     u_max: Float[Array, ""]
     sensing_radius: Float[Array, ""]
     robot: Robot = eqx.field(default_factory=SingleIntegrator)
-    lookahead: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.float32(0.3))
-    speed: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.float32(1.0))
-    gain: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.float32(1.0))
+    lookahead: Float[Array, ""] | None = None
+    speed: Float[Array, ""] | None = None
+    gain: Float[Array, ""] | None = None
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]):
         """:func:`oracle_step` as a method (the controller interface of ``scenarios``)."""
@@ -133,8 +133,10 @@ def make_oracle(scene, c: float = 1.0, margin: float = 0.05, sensing_radius: flo
                   c=jnp.broadcast_to(jnp.asarray(c, f32), (J,)),
                   margin=f32(float(scene.agent_radius) + margin),
                   goal_position=scene.goal_position, u_max=scene.u_max,
-                  sensing_radius=f32(sensing_radius), robot=robot, lookahead=f32(lookahead),
-                  speed=f32(speed), gain=f32(gain))
+                  sensing_radius=f32(sensing_radius), robot=robot,
+                  lookahead=f32(lookahead) if isinstance(robot, Unicycle) else None,
+                  speed=f32(speed) if isinstance(robot, DoubleIntegrator) else None,
+                  gain=f32(gain) if isinstance(robot, DoubleIntegrator) else None)
 
 
 def _solve_scaled(robot: Robot, u_nom, G, rhs, u_max):

@@ -18,7 +18,6 @@ learned model: nothing trains it (``trainable`` selects no leaf).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -59,8 +59,9 @@ def _check_robot(robot, prims: dict) -> None:
         got = robot_to_dict(prim.robot)
         if got != want:
             opts = "".join(f" robot.{k}={v:g}" for k, v in got["options"].items())
-            raise ConfigError(f"robot={want['name']}: the {key} primitive was trained for robot={got['name']}{opts} "
-                              f"(state_dim {got['state_dim']}); set robot= to match, or train primitives for this robot")
+            raise ConfigError(f"robot={want['name']}: the {key} primitive was trained for "
+                              f"robot={got['name']}{opts} (state_dim {got['state_dim']}); set robot= to match, "
+                              "or train primitives for this robot")
 
 
 def _learned_primitives(cfg: ComposeConfig):

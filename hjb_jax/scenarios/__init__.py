@@ -23,5 +23,5 @@ from hjb_jax.scenarios.street import (
 from hjb_jax.scenarios.timing import time_step_us
 
 __all__ = ["COLLISION", "RUNNING", "SUCCESS", "Episode", "Scene", "StreetCrossing", "advance", "car_positions",
-           "cbf_violations", "clearance", "element_specs", "episode_metrics", "initial_cars", "rollout", "rollout_batch",
-           "start_state", "street_scene", "time_step_us", "validate_street_crossing"]
+           "cbf_violations", "clearance", "element_specs", "episode_metrics", "initial_cars", "rollout",
+           "rollout_batch", "start_state", "street_scene", "time_step_us", "validate_street_crossing"]
