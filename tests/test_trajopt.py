@@ -79,11 +79,11 @@ def unicycle():
 
 def test_unicycle_agrees_with_the_grid(unicycle):
     """The two references of issue 15 against each other. Grid: 35^2 positions (h = 0.32), 24
-    headings. Measured: trajopt V below the grid's by 1 % to 12 % at 19 of 20 starts, 2.7 %
-    above at one, relative RMSE 0.036, scaled-policy cosine 0.994. The gap is the grid's first-
-    order error: on a 53^2 x 36 grid it shrinks to -8 % ... -0.8 %, RMSE 0.024 (too slow for
+    headings. Measured: trajopt V below the grid's at all 20 starts, by 0.5 % to 9.9 %,
+    relative RMSE 0.035, scaled-policy cosine 0.991. The gap is the grid's first-order error:
+    on a 53^2 x 36 grid it shrank from RMSE 0.036 to 0.024 on a similar sample (too slow for
     this file). Trajopt never undercuts the single integrator's Eq. (8), a lower bound
-    (C >= 1/2 |pdot|^2 + q): measured 0.2 % above it at least."""
+    (C >= 1/2 |pdot|^2 + q): measured 0.006 % above it at the closest."""
     robot, x, sol = unicycle
     assert bool(np.all(sol.converged)) and bool(np.all(sol.arrived))
     grid = grid_solve_nd(robot, RECT, jnp.zeros(2), Q, 0.1, axes=default_axes(robot, extent=5.5, n=35, n_theta=24))
@@ -103,7 +103,7 @@ def test_unicycle_agrees_with_the_grid(unicycle):
 def test_unicycle_is_below_turn_then_drive(unicycle):
     """Upper bound: turning in place towards the nearest point of S (forwards or reversing,
     whichever turn is shorter) at omega = sqrt(2q / r_omega), then driving straight in at
-    v = sqrt(2q), is feasible, so its cost bounds V. Measured: trajopt is 2 % to 22 % below."""
+    v = sqrt(2q), is feasible, so its cost bounds V. Measured: trajopt is 0.8 % to 16 % below."""
     robot, x, sol = unicycle
     x = np.asarray(x)
     r, lam = 0.1, 0.1
@@ -131,9 +131,9 @@ def double_integrator():
 
 def test_double_integrator_at_rest_matches_1d(double_integrator):
     """No discount. Facing a side: the 1-D Pontryagin value, measured within 4e-5 (relative).
-    Every start: at least the 1-D value at distance sdf (S lies outside the ball of that
-    radius, whose optimum is radial), and below constant acceleration sqrt(2q) straight to the
-    nearest point (feasible), cost (a^2/2 + q) sqrt(2 d / a)."""
+    Every start: at least the 1-D value at distance sdf (S lies outside the ball of that radius,
+    whose optimum is radial; measured 4e-5 above it at the closest), and below constant
+    acceleration sqrt(2q) straight to the nearest point (feasible), cost (a^2/2 + q) sqrt(2 d / a)."""
     robot, x = double_integrator
     sol = trajopt_solve(robot, RECT, jnp.zeros(2), Q, 0.0, x)
     assert bool(np.all(sol.converged)) and bool(np.all(sol.arrived))
@@ -155,7 +155,7 @@ def test_double_integrator_at_rest_matches_1d(double_integrator):
 def test_double_integrator_agrees_with_the_grid(double_integrator):
     """Discount 0.1 against the coarse 4-D grid (21^2 positions on [-4, 4]^2, h = 0.4; 11^2
     relative velocities up to 1.5). Measured: trajopt below the grid by 1.3 % to 8.5 %,
-    relative RMSE 0.055, policy cosine 0.995; the grid overestimates by as much against the
+    relative RMSE 0.035, policy cosine 0.996; the grid overestimates by as much against the
     exact 1-D solution (tests/test_grid_nd.py: +1.8 % to +9.9 %)."""
     robot, x = double_integrator
     sol = trajopt_solve(robot, RECT, jnp.zeros(2), Q, 0.1, x)
