@@ -10,10 +10,15 @@ from hjb_jax.cli import CONF_DIR, run_cli, run_hydra
 
 def _register():
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
     from hjb_jax.config.schema import TrainConfig
 
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+    # ``${robot_tag:${robot.name}}`` in out_dir: empty for the single integrator (its run
+    # directories keep their names), ``-<robot>`` for any other robot.
+    if not OmegaConf.has_resolver("robot_tag"):
+        OmegaConf.register_new_resolver("robot_tag", lambda name: "" if name == "single_integrator" else f"-{name}")
 
 
 def train_config(overrides: list[str]):

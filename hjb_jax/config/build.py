@@ -21,6 +21,7 @@ from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.dynamics import ElementDynamics
 from hjb_jax.element.env import EnvParams
+from hjb_jax.element.robots import RelativeDynamics, Robot, SingleIntegrator, robot_from_name
 from hjb_jax.learn.rules import Task, UpdateRule, first_order, maximal_subsolution, subsolution_distill
 from hjb_jax.models.base import ValueModel
 from hjb_jax.models.bspline import BSplineModel, Warp
@@ -62,7 +63,8 @@ def build(cfg: TrainConfig) -> Built:
     task = Task(env.cost, jnp.float32(cfg.discount))
     baseline = cfg.trainer.rule in ("ppo", "sb3_ppo")
     ref = None if cfg.reference == "none" else choose_reference(shape, cfg.element.velocity, env.cost,
-                                                                  cfg.discount, cfg.reference)
+                                                                  cfg.discount, cfg.reference, robot=env.robot,
+                                                                  speed_max=cfg.env.speed_max)
     return Built(shape=shape, env=env, task=task, model=None if baseline else build_model(cfg),
                  rule=None if baseline else build_rule(cfg), reference=ref, u_max=float(cfg.u_max),
                  role=cfg.element.role, eval_radius=float(cfg.env.eval_radius))
@@ -83,8 +85,17 @@ def build_shape(e: ElementConfig) -> geometry.Shape:
         raise ConfigError(str(err)) from None
 
 
+def build_robot(cfg: TrainConfig) -> Robot:
+    """The robot of ``cfg.robot`` (``ConfigError`` naming ``robot`` or ``robot.r_omega``)."""
+    return robot_from_name(cfg.robot.name, r_omega=cfg.robot.r_omega)
+
+
 def build_env(cfg: TrainConfig, shape=None, exploring: bool = True) -> EnvParams:
-    """The element task; ``exploring=False`` bounds inputs by ``u_max`` instead of ``env.explore_u_max``."""
+    """The element task; ``exploring=False`` bounds inputs by ``u_max`` instead of ``env.explore_u_max``.
+
+    The single integrator keeps ``ElementDynamics`` (every figure of the 2-D primitives is
+    unchanged); any other robot is bound to the element's velocity by ``RelativeDynamics``, and
+    its cost weight is ``cost.r`` times the robot's ``R``."""
     shape = build_shape(cfg.element) if shape is None else shape
     ev = cfg.env
     br = float(shape.bounding_radius())
@@ -92,10 +103,15 @@ def build_env(cfg: TrainConfig, shape=None, exploring: bool = True) -> EnvParams
         raise ConfigError(f"env.domain_radius ({ev.domain_radius}) must exceed the element's "
                           f"bounding radius ({br:.3g})")
     bound, center = explore_disc(cfg) if exploring else (cfg.u_max, (0.0, 0.0))
-    return EnvParams(shape, ElementDynamics(cfg.element.velocity),
-                     Cost(cfg.cost.q, cfg.cost.r * np.eye(2)), dt=ev.dt,
+    robot = build_robot(cfg)
+    if isinstance(robot, SingleIntegrator):
+        dyn, R = ElementDynamics(cfg.element.velocity), np.eye(2)
+    else:
+        dyn, R = RelativeDynamics(robot, cfg.element.velocity), np.asarray(robot.R)
+    return EnvParams(shape, dyn, Cost(cfg.cost.q, cfg.cost.r * R), dt=ev.dt,
                      domain_radius=ev.domain_radius, u_bound=bound, u_center=center,
-                     max_steps=ev.max_steps, near_fraction=ev.near_fraction, near_band=ev.near_band)
+                     max_steps=ev.max_steps, near_fraction=ev.near_fraction, near_band=ev.near_band,
+                     speed_max=ev.speed_max)
 
 
 def u_star_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
@@ -119,6 +135,12 @@ def explore_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
     if ev.explore == "disc":
         return float(ev.explore_u_max), (0.0, 0.0)
     radius, center = u_star_disc(cfg)
+    if cfg.robot.name != "single_integrator":
+        # In the robot's own (scaled) inputs the element's velocity is no centre: a unicycle
+        # cancels it with (v, omega) at any heading, a double integrator's input is an
+        # acceleration. The R-ball at 0 grown by |v| holds the same u*.
+        v = float(np.linalg.norm(np.asarray(cfg.element.velocity, np.float64)))
+        return ev.explore_margin * (radius + v), (0.0, 0.0)
     return ev.explore_margin * radius, center
 
 
@@ -134,11 +156,25 @@ def build_model(cfg: TrainConfig, key=None) -> ValueModel:
         return _gp(cfg)
     if cfg.model.type == "bspline":
         m = cfg.model
+        robot = build_robot(cfg)
+        d = int(robot.state_dim)
         warp = None
         if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
             pts = np.asarray(build_shape(cfg.element).boundary_points(512))
-            warp = Warp(pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin, m.refine_width, m.refine)
-        return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
+            lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
+            if d > 2:  # past the position the warp is the identity (its interval lies far outside)
+                lo = np.r_[lo, np.full(d - 2, 1e4)]
+                hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
+            warp = Warp(lo, hi, m.refine_width, m.refine)
+        if d == 2 and m.degree == 3:
+            return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
+        r = float(cfg.env.domain_radius)
+        bounds, spacings = [(-r, r), (-r, r)], [m.knot_spacing] * 2
+        for per in robot.periodic[2:]:
+            bounds.append((-math.pi, math.pi) if per else (-cfg.env.speed_max, cfg.env.speed_max))
+            spacings.append(m.heading_spacing if per else m.speed_spacing)
+        return BSplineModel.on_axes(bounds, spacings, robot.periodic, smoothness=m.smoothness, warp=warp,
+                                    degree=m.degree)
     key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
     q = float(cfg.cost.q)
     scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0

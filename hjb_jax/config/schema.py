@@ -36,6 +36,14 @@ class ElementConfig:
 
 
 @dataclass
+class RobotConfig:
+    """The agent (MATH.md section 8; ``hjb_jax.element.robots``): ``robot=<name>`` in ``hjb-train``."""
+
+    name: str = "single_integrator"  # single_integrator | unicycle | double_integrator
+    r_omega: float = 0.1  # unicycle: turning cost weight, C = 1/2 (v^2 + r_omega omega^2) + q (> 0)
+
+
+@dataclass
 class CostConfig:
     """Eq. (2) with R = r I, u_c = 0 and constant q_c = q."""
 
@@ -58,6 +66,7 @@ class EnvConfig:
     explore_margin: float = 2.0  # 1.5 left the car's V = 0.3 level set 0.056 off on seed 3 (2.0: 0.024)
     near_fraction: float = 0.3
     near_band: float = 1.0
+    speed_max: float = 1.5  # double integrator: relative speeds |w| <= this (starts, domain, evaluation)
 
 
 @dataclass
@@ -69,6 +78,9 @@ class ModelConfig:
     refine: float = 2.0  # bspline: the grid is this many times finer near the element (coordinate warp; 1: off)
     refine_margin: float = 0.8  # bspline: the refined box is the element's bounding box grown by this (m)
     refine_width: float = 0.3  # bspline: width of the warp's smooth transition (m)
+    degree: int = 3  # bspline: 3 (cubic, 4^d weights per point) or 2 (quadratic, 3^d: the 3-D and 4-D default)
+    heading_spacing: float = 0.8  # bspline: node spacing of a periodic axis (the unicycle's heading, rad)
+    speed_spacing: float = 0.5  # bspline: node spacing of a relative-velocity axis (m/s)
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
     lengthscale: float = 0.75
     jitter: float = 1e-2  # GP Gram-matrix jitter s2: keeps (K + s2 I)^{-1} small enough for float32
@@ -134,6 +146,7 @@ class TrainerConfig:
 @dataclass
 class TrainConfig:
     element: ElementConfig = field(default_factory=ElementConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -9,11 +9,13 @@ import numpy as np
 from hjb_jax.checks import ConfigError, check_all_finite, check_finite, check_int_at_least, check_nonneg, check_positive
 from hjb_jax.config.build import build_shape, u_star_disc
 from hjb_jax.config.schema import RULES, PPOConfig, TrainConfig
+from hjb_jax.element.robots import robot_from_name
 
 
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Range checks with one clear line per failure; warnings for odd but legal input."""
     check_all_finite(cfg)
+    robot = robot_from_name(cfg.robot.name, r_omega=cfg.robot.r_omega)  # names robot / robot.r_omega
     e = cfg.element
     if e.kind not in ("rectangle", "circle", "polygon", "random_polygon"):
         raise ConfigError(f"element.kind must be rectangle, circle, polygon or random_polygon "
@@ -74,6 +76,17 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if m.type not in ("gp", "bspline", "mlp", "ppo"):
         raise ConfigError(f"model.type must be gp, bspline, mlp or ppo (got {m.type!r})")
     check_positive("model.knot_spacing", m.knot_spacing)
+    if m.degree not in (2, 3):
+        raise ConfigError(f"model.degree must be 2 or 3 (got {m.degree!r})")
+    check_positive("model.heading_spacing", m.heading_spacing)
+    check_positive("model.speed_spacing", m.speed_spacing)
+    check_positive("env.speed_max", ev.speed_max)
+    if robot.state_dim > 2 and m.type == "gp":
+        raise ConfigError(f"model.type=gp is the dense GP, 2-D only: robot={cfg.robot.name} has a "
+                          f"{robot.state_dim}-D state (use model=bspline, the sparse critic)")
+    if robot.state_dim > 2 and m.type in ("mlp", "ppo"):
+        raise ConfigError(f"model.type={m.type} takes a 2-D state today: robot={cfg.robot.name} has a "
+                          f"{robot.state_dim}-D state (use model=bspline)")
     check_nonneg("model.smoothness", m.smoothness)
     if not float(check_finite("model.refine", m.refine)) >= 1.0:
         raise ConfigError(f"model.refine must be >= 1 (1: no refinement; got {m.refine})")

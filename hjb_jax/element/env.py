@@ -1,10 +1,15 @@
 """A pure functional element environment: ``reset`` / ``step`` over a state pytree.
 
 One element (a goal or an obstacle) sits at the origin of its frame; the agent's
-state is its relative position ``x`` (MATH.md section 1). An episode is
+state ``x`` is its relative state for the robot of ``params.dynamics`` (MATH.md
+sections 1 and 8): the relative position (2,) for the single integrator, with the
+relative heading for the unicycle (3,) or the relative velocity for the double
+integrator (4,). An episode is
 
-- *terminated* when ``x`` enters the element set ``S`` (contact / reach),
-- *truncated* at ``max_steps`` or when ``x`` leaves the training disc.
+- *terminated* when the relative *position* enters the element set ``S`` (contact / reach),
+- *truncated* at ``max_steps``, when the position leaves the training disc, or when a
+  non-periodic coordinate past the position (a relative velocity) leaves the ball
+  ``|x[2:]| <= speed_max``.
 
 Every function is pure and jittable and vmaps over thousands of episodes (and
 over element parameters: sizes, speeds, costs are traced fields). The learner
@@ -23,6 +28,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.dynamics import ElementDynamics, clip_norm
+from hjb_jax.element.robots import RelativeDynamics, Robot, SingleIntegrator
 
 
 class EnvParams(eqx.Module):
@@ -30,14 +36,20 @@ class EnvParams(eqx.Module):
 
     Attributes:
         shape: the element set ``S`` (a ``hjb_jax.element.geometry`` shape).
-        dynamics: relative dynamics (element motion).
+        dynamics: relative dynamics: ``ElementDynamics`` (the single integrator) or a
+            ``hjb_jax.element.robots.RelativeDynamics`` (any robot and the element motion).
         cost: running cost, Eq. (2).
         dt: time step of the simulator.
         domain_radius: radius of the training disc around the element.
         u_bound: input bound of this environment (the exploration bound during
             training, ``u_max`` at deployment): inputs lie in ``|u - u_center| <= u_bound``.
-        u_center: (2,) centre of that input disc (zero at deployment; the element's velocity
-            for ``env.explore=u_star`` exploration, where every ``u*`` lies).
+        u_center: (m,) centre of that input disc (zero at deployment; the element's velocity
+            for ``env.explore=u_star`` exploration, where every ``u*`` lies). The disc is
+            Euclidean for a robot with ``R = I`` and the ball ``(u - c)^T R (u - c) <= u_bound^2``
+            otherwise (the unicycle's turning is cheap, so its turn rates range wider).
+        speed_max: () radius of the ball of the non-periodic coordinates past the position
+            (the double integrator's relative velocity): starts are uniform in it, and an
+            episode that leaves it is truncated. Unused by robots without such coordinates.
         near_fraction: fraction of episodes started in the band
             ``0 < d(x) < near_band`` around the element (the rest start uniformly
             in the disc). Contacts are what fix ``V = 0`` on ``S``; starting some
@@ -54,13 +66,14 @@ class EnvParams(eqx.Module):
     dt: Float[Array, ""]
     domain_radius: Float[Array, ""]
     u_bound: Float[Array, ""]
-    u_center: Float[Array, " 2"]
+    u_center: Float[Array, " m"]
     near_fraction: Float[Array, ""]
     near_band: Float[Array, ""]
+    speed_max: Float[Array, ""]
     max_steps: int = eqx.field(static=True)
 
     def __init__(self, shape, dynamics=None, cost=None, dt=0.1, domain_radius=5.5, u_bound=1.0,
-                 max_steps=100, near_fraction=0.0, near_band=1.0, u_center=(0.0, 0.0)):
+                 max_steps=100, near_fraction=0.0, near_band=1.0, u_center=(0.0, 0.0), speed_max=1.5):
         self.shape = shape
         self.dynamics = ElementDynamics() if dynamics is None else dynamics
         self.cost = Cost() if cost is None else cost
@@ -70,13 +83,23 @@ class EnvParams(eqx.Module):
         self.u_center = jnp.asarray(u_center, jnp.float32)
         self.near_fraction = jnp.asarray(near_fraction, jnp.float32)
         self.near_band = jnp.asarray(near_band, jnp.float32)
+        self.speed_max = jnp.asarray(speed_max, jnp.float32)
         self.max_steps = int(max_steps)
+
+    @property
+    def robot(self) -> Robot:
+        """The robot whose relative state ``x`` is (the single integrator for ``ElementDynamics``)."""
+        return self.dynamics.robot if isinstance(self.dynamics, RelativeDynamics) else SingleIntegrator()
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.robot.state_dim)
 
 
 class EnvState(NamedTuple):
-    """State of one episode: relative position (2,), step count, RNG key."""
+    """State of one episode: relative state (n,), step count, RNG key."""
 
-    x: Float[Array, " 2"]
+    x: Float[Array, " n"]
     t: Int[Array, ""]
     key: PRNGKeyArray
 
@@ -85,19 +108,20 @@ class Transition(NamedTuple):
     """One observed transition (what the learner may read).
 
     Attributes:
-        x: (2,) state before the step.
-        u: (2,) applied (clipped) input.
-        xdot: (2,) finite-difference estimate ``(x_next - x) / dt``.
-        x_next: (2,) state after the step.
+        x: (n,) state before the step.
+        u: (m,) applied (clipped) input.
+        xdot: (n,) finite-difference estimate ``(x_next - x) / dt`` (periodic differences
+            wrapped, ``robot.displacement``).
+        x_next: (n,) state after the step.
         cost: running cost ``C(x, u)`` (the learner knows its own cost).
         terminated: the step entered ``S``.
         truncated: step limit reached or the disc was left.
     """
 
-    x: Float[Array, " 2"]
-    u: Float[Array, " 2"]
-    xdot: Float[Array, " 2"]
-    x_next: Float[Array, " 2"]
+    x: Float[Array, " n"]
+    u: Float[Array, " m"]
+    xdot: Float[Array, " n"]
+    x_next: Float[Array, " n"]
     cost: Float[Array, ""]
     terminated: Bool[Array, ""]
     truncated: Bool[Array, ""]
@@ -118,11 +142,13 @@ def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
     return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
-def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Float[Array, " 2"]:
-    """A start state in the training disc, outside ``S`` (rejection sampling).
+def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Float[Array, " n"]:
+    """A start state in the training domain, its position outside ``S`` (rejection sampling).
 
-    Uniform in the disc with probability ``1 - near_fraction``, else uniform in
-    the band ``0 < d < near_band`` intersected with the disc.
+    The position is uniform in the disc with probability ``1 - near_fraction``, else uniform
+    in the band ``0 < d < near_band`` intersected with the disc. Past the position, a periodic
+    coordinate (a heading) is uniform on ``[-pi, pi)`` and the others (a relative velocity)
+    uniform in the ball ``|x[2:]| <= speed_max``.
     """
     k1, k2 = jax.random.split(key)
     cand = uniform_ball(k1, params.domain_radius, (n_tries,))
@@ -131,7 +157,65 @@ def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Flo
     ok = (d > 0.0) & (~near | (d < params.near_band))
     ok_any = (d > 0.0)
     idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(ok_any))
-    return cand[idx]
+    pos = cand[idx]
+    robot = params.robot
+    if robot.state_dim == 2:
+        return pos
+    return jnp.concatenate([pos, _sample_rest(robot, params.speed_max, jax.random.fold_in(key, 1))])
+
+
+def _sample_rest(robot: Robot, speed_max, key) -> Float[Array, " k"]:
+    """The coordinates past the position: periodic ones uniform on [-pi, pi), the others
+    uniform in the ball of radius ``speed_max``."""
+    per = robot.periodic[2:]
+    k1, k2, k3 = jax.random.split(key, 3)
+    ang = jax.random.uniform(k1, (len(per),), _F32, minval=-jnp.pi, maxval=jnp.pi)
+    k = sum(1 for p in per if not p)
+    if k == 0:
+        return ang
+    g = jax.random.normal(k2, (k,), _F32)
+    r = speed_max * jax.random.uniform(k3, (), _F32) ** (1.0 / k)
+    ball = r * g / jnp.maximum(jnp.linalg.norm(g), 1e-12)
+    out, j, i = [], 0, 0
+    for p in per:
+        if p:
+            out.append(ang[i])
+        else:
+            out.append(ball[j])
+            j += 1
+        i += 1
+    return jnp.stack(out)
+
+
+def _rest_norm(robot: Robot, x: Float[Array, " n"]) -> Float[Array, ""]:
+    """Norm of the non-periodic coordinates past the position (0 when there are none)."""
+    keep = [i for i, p in enumerate(robot.periodic) if i >= 2 and not p]
+    if not keep:
+        return jnp.zeros((), x.dtype)
+    return jnp.linalg.norm(x[jnp.asarray(keep)])
+
+
+def clip_input(params: EnvParams, u: Float[Array, " m"]) -> Float[Array, " m"]:
+    """``u`` moved onto the input ball of ``params`` (Euclidean for ``R = I``, else the R-ball)."""
+    robot = params.robot
+    if _euclidean(robot):
+        return params.u_center + clip_norm(u - params.u_center, params.u_bound)
+    w = clip_norm(robot.scale_input(u - params.u_center), params.u_bound)
+    return params.u_center + robot.unscale_input(w)
+
+
+def sample_inputs(params: EnvParams, key: PRNGKeyArray, n: int) -> Float[Array, "n m"]:
+    """``n`` inputs uniform in the input ball of ``params`` (see ``EnvParams.u_center``)."""
+    robot = params.robot
+    w = uniform_ball(key, params.u_bound, (n,))
+    if _euclidean(robot):
+        return params.u_center + w
+    return params.u_center + jax.vmap(robot.unscale_input)(w)
+
+
+def _euclidean(robot: Robot) -> bool:
+    """True for the robots whose input weight is ``R = I`` (decided per class, outside jit)."""
+    return type(robot).R is Robot.R
 
 
 def reset(params: EnvParams, key: PRNGKeyArray) -> EnvState:
@@ -140,25 +224,29 @@ def reset(params: EnvParams, key: PRNGKeyArray) -> EnvState:
     return EnvState(x=sample_state(params, sub), t=jnp.zeros((), jnp.int32), key=key)
 
 
-def step(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
-    """Advance one step of ``dt`` under input ``u`` (clipped to ``|u - u_center| <= u_bound``).
+def step(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
+    """Advance one step of ``dt`` under input ``u`` (clipped to the input ball, :func:`clip_input`).
 
     Returns:
         ``(next_state, transition)``. ``next_state`` has *not* been reset; use
         ``auto_reset`` (or ``step_auto_reset``) to start a new episode on ``done``.
     """
-    u = params.u_center + clip_norm(u - params.u_center, params.u_bound)
+    robot = params.robot
+    u = clip_input(params, u)
     x_next = params.dynamics.integrate(state.x, u, params.dt)
-    terminated = params.shape.sdf(x_next) <= 0.0
+    terminated = params.shape.sdf(robot.position(x_next)) <= 0.0
     # Contact is an event: like an ODE solver with event detection, the simulator
     # ends the step at the first crossing of the boundary (bisection on the
     # fraction of the step), so the terminal state lies on the boundary of S.
     tau = jnp.where(terminated, _contact_fraction(params, state.x, u), 1.0)
     x_next = jnp.where(terminated, params.dynamics.integrate(state.x, u, tau * params.dt), x_next)
     t = state.t + 1
-    truncated = (~terminated) & ((t >= params.max_steps)
-                                 | (jnp.linalg.norm(x_next) > params.domain_radius))
-    tr = Transition(x=state.x, u=u, xdot=(x_next - state.x) / (tau * params.dt), x_next=x_next,
+    out = jnp.linalg.norm(robot.position(x_next)) > params.domain_radius
+    if robot.state_dim > 2:
+        out = out | (_rest_norm(robot, x_next) > params.speed_max)
+    truncated = (~terminated) & ((t >= params.max_steps) | out)
+    xdot = robot.displacement(x_next, state.x) / (tau * params.dt)
+    tr = Transition(x=state.x, u=u, xdot=xdot, x_next=x_next,
                     cost=params.cost(state.x, u), terminated=terminated, truncated=truncated)
     return EnvState(x=x_next, t=t, key=state.key), tr
 
@@ -169,14 +257,14 @@ def _contact_fraction(params: EnvParams, x, u, iters: int = 20):
     def body(_, lohi):
         lo, hi = lohi
         mid = 0.5 * (lo + hi)
-        inside = params.shape.sdf(params.dynamics.integrate(x, u, mid * params.dt)) <= 0.0
+        inside = params.shape.sdf(params.robot.position(params.dynamics.integrate(x, u, mid * params.dt))) <= 0.0
         return jnp.where(inside, lo, mid), jnp.where(inside, mid, hi)
 
     _, hi = jax.lax.fori_loop(0, iters, body, (jnp.float32(0.0), jnp.float32(1.0)))
     return hi
 
 
-def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " 2"]):
+def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
     """``step``, then ``reset`` in place when the episode ended (keeps shapes for ``scan``)."""
     nxt, tr = step(params, state, u)
     key, sub = jax.random.split(nxt.key)
@@ -190,15 +278,15 @@ def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: 
                     policy=None, uniform_fraction=1.0, noise=0.3) -> Transition:
     """Collect ``n_envs x n_steps`` exploration transitions.
 
-    Each input is, with probability ``uniform_fraction``, uniform in
-    ``|u - params.u_center| <= params.u_bound``; otherwise ``policy(x) + noise * N(0, I)`` (then
+    Each input is, with probability ``uniform_fraction``, uniform in the input ball
+    (:func:`sample_inputs`); otherwise ``policy(x) + noise * N(0, I)`` (then
     clipped to the bound). Identity (5) of MATH.md holds for every input, so any
     exploration policy gives valid data; sampling around the current policy makes
     the subsolution constraints bind where it matters. Episodes are vmapped over
     ``n_envs`` and scanned over ``n_steps`` with auto-reset.
 
     Args:
-        policy: ``(n, 2) -> (n, 2)`` (e.g. a model's ``policy``) or ``None``.
+        policy: ``(N, n) -> (N, m)`` (e.g. a model's ``policy``) or ``None``.
 
     Returns:
         a ``Transition`` whose leaves have leading shape ``(n_steps, n_envs)``.
@@ -208,9 +296,9 @@ def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: 
 
     def body(states, k):
         k1, k2, k3 = jax.random.split(k, 3)
-        u = params.u_center + uniform_ball(k1, params.u_bound, (n_envs,))
+        u = sample_inputs(params, k1, n_envs)
         if policy is not None:
-            u_pol = policy(states.x) + noise * jax.random.normal(k2, (n_envs, 2), _F32)
+            u_pol = policy(states.x) + noise * jax.random.normal(k2, u.shape, _F32)
             coin = jax.random.uniform(k3, (n_envs, 1), _F32) < uniform_fraction
             u = jnp.where(coin, u, u_pol)
         return jax.vmap(step_auto_reset, (None, 0, 0))(params, states, u)

@@ -61,6 +61,11 @@ class SubsolutionSettings:
         working_set: rows per interior-point solve (constraint generation,
             ``ipm.solve_qp_working_set``); 0: every row at once.
         working_rounds: most constraint-generation rounds.
+        actor: ``lm`` (Levenberg-Marquardt on Eq. (6), ``actor_iters`` solves) or ``linear``
+            (one linear least-squares solve with a head for ``1/2 u*^T R u*`` plus the critic's
+            residual, ``hjb_jax.learn.subsolution.actor_linear``).
+        actor_cg_iters: ``actor=linear``: 0 solves directly; > 0 runs that many conjugate-gradient
+            steps instead (matrix-free, for 3-D and 4-D grids).
     """
 
     ridge: float = 1e-3
@@ -70,6 +75,8 @@ class SubsolutionSettings:
     max_contacts: int = 2000
     working_set: int = 0
     working_rounds: int = 8
+    actor: str = "lm"
+    actor_cg_iters: int = 0
 
 
 @dataclass

@@ -153,6 +153,62 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
     return mu_u, jnp.sqrt(jnp.mean(r**2))
 
 
+def actor_linear(model: LinearHeads, tr, task, cg_iters: int = 0, damping: float = 1e-3,
+                 max_points: int | None = None):
+    """Fit ``mu_u`` by one linear least-squares solve (no Levenberg-Marquardt loop).
+
+    ``A_critic`` is exactly quadratic in ``u`` at a fixed ``x`` (Eq. (6)):
+    ``A_critic(x, u) = 1/2 u^T R u - u^T R u*(x) + c(x)``, with ``c = 1/2 u*^T R u* + e`` and ``e``
+    the HJB residual of the critic at ``x``. Giving ``c`` a head of its own on the actor's basis
+    makes the fit linear in ``(mu_u, mu_c)``:
+
+        A_critic_i - 1/2 u_i^T R u_i  =  -(R u_i)^T J_i mu_u + J_i mu_c,
+
+    one solve with ``(m + 1) n`` unknowns instead of ``actor_iters`` solves with ``m n``, and the
+    critic's residual ``e`` is absorbed by ``c`` instead of bending ``u*``. ``cg_iters = 0`` solves
+    the normal equations directly (block tridiagonal on a grid); ``cg_iters > 0`` runs that many
+    Jacobi-preconditioned conjugate-gradient steps instead, matrix-free (``O(M k)`` per step,
+    no band: for a 3-D or 4-D grid whose band makes the factor costly). Uses the first
+    ``max_points`` transitions, by default ``max(12000, 12 n)``. Returns ``(mu_u (n, m), RMS
+    residual)``.
+    """
+    n = model.actor_weights().shape[0]
+    if max_points is None:
+        max_points = max(12000, 12 * n)
+    tr = jax.tree.map(lambda a: a[:max_points], tr)
+    R = task.cost.R
+    m = tr.u.shape[1]
+    V = model.value(tr.x)
+    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
+    a_critic = tr.cost + gV - task.discount * V
+    t = a_critic - 0.5 * jnp.einsum("ni,ij,nj->n", tr.u, R, tr.u)
+    g = jnp.concatenate([-(tr.u @ R.T), jnp.ones_like(t)[:, None]], 1)  # (N, m + 1)
+    Jr = model.actor_rows(tr.x).outer(g)  # columns j (m + 1) + c: mu_u[j, c] for c < m, mu_c[j] last
+    rhs = Jr.rmatvec(t)
+    if cg_iters <= 0:
+        H = Jr.normal(jnp.ones_like(t))
+        lam = damping * trace(H) / ((m + 1) * n)
+        theta = spd_solver(add_identity(H, lam))(rhs)
+    else:
+        diag = jnp.zeros(Jr.n, t.dtype).at[Jr.idx].add(Jr.val**2)
+        lam = damping * jnp.sum(diag) / Jr.n
+        dinv = 1.0 / (diag + lam)
+
+        def op(v):
+            return Jr.rmatvec(Jr.matvec(v)) + lam * v
+
+        theta, _ = jax.scipy.sparse.linalg.cg(op, rhs, maxiter=cg_iters, M=lambda v: dinv * v)
+    theta = theta.reshape(n, m + 1)
+    r = Jr.matvec(theta.reshape(-1)) - t
+    return theta[:, :m], jnp.sqrt(jnp.mean(r**2))
+
+
+def _actor(model, tr, task, s):
+    if s.actor == "linear":
+        return actor_linear(model, tr, task, s.actor_cg_iters)
+    return actor_lm(model, tr, task, s.actor_iters)
+
+
 def subsolution_fit(model: LinearHeads, tr, task, s):
     """Critic by the maximal-subsolution QP, then actor by LM, with settings ``s`` (``SubsolutionSettings``).
 
@@ -162,7 +218,7 @@ def subsolution_fit(model: LinearHeads, tr, task, s):
     mu_v, res, counts = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts,
                                   s.working_set, s.working_rounds)
     model = model.with_heads(critic_head=mu_v)
-    mu_u, r_rms = actor_lm(model, tr, task, s.actor_iters)
+    mu_u, r_rms = _actor(model, tr, task, s)
     model = model.with_heads(actor_head=mu_u)
     info = {"loss": 0.5 * r_rms**2, "qp_gap": res.gap, "qp_primal": res.primal_residual,
             "qp_dual": res.dual_residual, "qp_converged": res.converged.astype(jnp.float32),

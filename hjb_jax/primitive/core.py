@@ -90,9 +90,10 @@ def model_spec(model) -> dict[str, Any]:
                 "depth": int(model.depth), "input_scale": float(model.input_scale),
                 "value_scale": float(model.value_scale)}
     if isinstance(model, BSplineModel):
-        return {"type": "bspline", "lo": np.asarray(model.lo).tolist(), "spacing": float(model.spacing),
+        return {"type": "bspline", "lo": np.asarray(model.lo).tolist(), "spacing": np.asarray(model.spacing).tolist(),
                 "shape": list(model.shape), "smoothness": float(model.smoothness), "m": int(model.w_u.shape[1]),
-                "warp": None if model.warp is None else model.warp.to_dict()}
+                "warp": None if model.warp is None else model.warp.to_dict(),
+                "period": list(model.period), "tie": float(model.tie), "degree": int(model.degree)}
     if isinstance(model, PPOModel):
         return {"type": "ppo", "policy_sizes": model.policy_sizes, "value_sizes": model.value_sizes,
                 "activation": model.activation, "squash": model.squash}
@@ -110,7 +111,8 @@ def _skeleton(spec: dict[str, Any]):
     if spec["type"] == "bspline":
         warp = spec.get("warp")  # absent in primitives written before the warp existed: the plain grid
         return BSplineModel(spec["lo"], spec["spacing"], spec["shape"], m=spec["m"], smoothness=spec["smoothness"],
-                            warp=None if warp is None else Warp(**warp))
+                            warp=None if warp is None else Warp(**warp), period=spec.get("period"),
+                            tie=spec.get("tie", 1e4), degree=spec.get("degree", 3))
     if spec["type"] == "ppo":
         return PPOModel.skeleton(spec["policy_sizes"], spec["value_sizes"], spec["activation"], spec["squash"])
     raise ValueError(f"primitive.json: model.type must be 'gp', 'bspline', 'mlp' or 'ppo' (got {spec['type']!r})")

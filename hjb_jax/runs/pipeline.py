@@ -18,6 +18,7 @@ import numpy as np
 
 from hjb_jax import config as C
 from hjb_jax.element import env as envlib
+from hjb_jax.element.cost import Cost
 from hjb_jax.element import geometry
 from hjb_jax.learn.diagnostics import hjb_residual
 from hjb_jax.learn.train import TrainingDiverged, init_state, resolve_batch_method, stack, train, unstack
@@ -40,7 +41,9 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         key: PRNG key of the held-out transitions.
     """
     out: dict = {}
-    if reference is not None:
+    if reference is not None and reference.robot is not None:
+        out.update(_robot_metrics(prim, reference, eval_radius))
+    elif reference is not None:
         grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
         m = _grid_metrics(prim.model, grid, Vr, ur, prim.shape.distance(grid))
         out.update({k: float(v) for k, v in m.items()})
@@ -61,6 +64,43 @@ def _grid_metrics(model, grid, Vr, ur, dist):
     out.update(near_metrics(V, Vr, ur, dist))
     out["value_min"] = jnp.min(V)
     out["value_max_deficit"] = jnp.max(Vr - V) / jnp.max(Vr)  # the largest undershoot, relative to max V
+    return out
+
+
+def _robot_metrics(prim: Primitive, reference: Reference, eval_radius: float) -> dict:
+    """The errors of a primitive for a robot with d > 2 against its grid reference.
+
+    The evaluation states are each position of the 2-D evaluation lattice (spacing 0.1) with 16
+    headings or relative velocities (``Reference.on_grid``). The policy cosine is taken in the
+    scaled inputs ``R^(1/2) u``, where the composer works. The unicycle's figures come with
+    ``heading_blind_rel_rmse``: the single integrator's exact V at the same position against the
+    same reference (turning is cheap, so this is already close, and the bar sits below it)."""
+    from hjb_jax.element.robots import Unicycle
+    from hjb_jax.reference.choice import choose_reference
+
+    grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
+    L = jnp.linalg.cholesky(prim.robot.R).T
+    m = _scaled_metrics(prim.model, grid, Vr, ur, prim.shape.distance(grid[:, :2]), L)
+    out = {k: float(v) for k, v in m.items()}
+    out.update({"reference": reference.name, "eval_points": int(grid.shape[0]), "band_points": int(out["band_points"]),
+                "robot": prim.robot.name, "state_dim": int(prim.robot.state_dim)})
+    if isinstance(prim.robot, Unicycle):
+        si = choose_reference(prim.shape, prim.velocity, Cost(prim.cost.q), prim.discount)
+        if si is not None:
+            Vb, _ = si.fn(grid[:, :2])
+            out["heading_blind_rel_rmse"] = float(jnp.sqrt(jnp.mean((Vb - Vr) ** 2)) / jnp.sqrt(jnp.mean(Vr**2)))
+    return out
+
+
+@eqx.filter_jit
+def _scaled_metrics(model, grid, Vr, ur, dist, L):
+    V, u = model.value_policy(grid)
+    out = dict(reference_metrics(V, u @ L.T, Vr, ur @ L.T))
+    inb = (dist > 0) & (dist <= 1.0)
+    out["band_value_rmse"] = jnp.sqrt(jnp.sum(jnp.where(inb, (V - Vr) ** 2, 0.0)) / jnp.maximum(jnp.sum(inb), 1))
+    out["band_points"] = jnp.sum(inb)
+    out["value_min"] = jnp.min(V)
+    out["value_max_deficit"] = jnp.max(Vr - V) / jnp.max(Vr)
     return out
 
 
@@ -184,7 +224,7 @@ def make_primitive(built: C.Built, model) -> Primitive:
     """The primitive of a trained ``model`` for the element of ``built``."""
     return Primitive(model=model, shape=built.shape, velocity=built.env.dynamics.velocity, cost=built.task.cost,
                      discount=built.task.discount, domain_radius=built.env.domain_radius,
-                     u_max=jnp.float32(built.u_max), kind=built.role)
+                     u_max=jnp.float32(built.u_max), kind=built.role, robot=built.env.robot)
 
 
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,

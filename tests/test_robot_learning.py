@@ -1,0 +1,174 @@
+"""Robots in the element task and the learner (issue 15): the d-dimensional env, the periodic and
+quadratic B-spline basis, the linear actor fit, the robot config, and small training runs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax.checks import ConfigError
+from hjb_jax.element import env as envlib
+from hjb_jax.element import geometry
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.env import Transition
+from hjb_jax.element.robots import DoubleIntegrator, RelativeDynamics, Unicycle
+from hjb_jax.learn.rules import Task
+from hjb_jax.learn.subsolution import actor_linear
+from hjb_jax.models.bspline import BSplineModel
+
+PI = np.pi
+
+
+def _env(robot, velocity=(0.0, 0.0), u_bound=2.0, **kw):
+    return envlib.EnvParams(geometry.Rectangle(4.0, 2.0), RelativeDynamics(robot, velocity), Cost(0.5, robot.R),
+                            u_bound=u_bound, near_fraction=0.3, **kw)
+
+
+# --------------------------------------------------------------------------- the env in d dimensions
+
+
+def test_unicycle_env_transitions_are_in_its_state_space():
+    rob = Unicycle(0.1)
+    p = _env(rob, (0.8, 0.0))
+    tr = envlib.flatten(jax.jit(lambda k: envlib.rollout_explore(p, k, 64, 60))(jax.random.PRNGKey(0)))
+    x, xn, u = np.asarray(tr.x), np.asarray(tr.x_next), np.asarray(tr.u)
+    assert x.shape[1] == 3 and u.shape[1] == 2
+    assert np.all(x[:, 2] >= -PI) and np.all(x[:, 2] < PI)  # headings wrapped
+    # inputs in the R-ball (u - c)^T R (u - c) <= u_bound^2, not the Euclidean disc
+    quad = u[:, 0] ** 2 + 0.1 * u[:, 1] ** 2
+    assert np.max(quad) <= 4.0 * (1 + 1e-5) and np.max(np.abs(u[:, 1])) > 2.5
+    # xdot: the wrapped displacement over the step (a heading crossing -pi/pi gives a small xdot)
+    live = ~np.asarray(tr.terminated)
+    step = np.asarray(tr.xdot)[live] * 0.1
+    assert np.max(np.abs(step[:, 2])) <= 0.1 * np.max(np.abs(u[:, 1])) + 1e-4
+    # contact in position only: terminal states lie on the rectangle's boundary, any heading
+    term = np.asarray(tr.terminated)
+    assert term.sum() > 0
+    d = np.asarray(p.shape.sdf(jnp.asarray(xn[term, :2])))
+    assert np.all(np.abs(d) < 1e-3)
+    assert np.ptp(xn[term, 2]) > 1.0
+
+
+def test_double_integrator_env_truncates_when_the_relative_speed_leaves_its_ball():
+    rob = DoubleIntegrator()
+    p = _env(rob, speed_max=1.0)
+    s0 = envlib.EnvState(x=jnp.asarray([3.0, 3.0, 0.95, 0.0]), t=jnp.int32(0), key=jax.random.PRNGKey(0))
+    _, tr = envlib.step(p, s0, jnp.asarray([1.0, 0.0]))  # accelerates past |w| = 1
+    assert bool(tr.truncated) and not bool(tr.terminated)
+    starts = jax.vmap(envlib.reset, (None, 0))(p, jax.random.split(jax.random.PRNGKey(1), 2000)).x
+    w = np.linalg.norm(np.asarray(starts)[:, 2:], axis=1)
+    assert w.max() <= 1.0 + 1e-6 and w.mean() > 0.5  # uniform in the ball: mean radius 2/3
+
+
+# --------------------------------------------------------------------------- the basis
+
+
+def _beta2(r):
+    """The centred quadratic B-spline from its textbook piecewise form."""
+    a = np.abs(r)
+    return np.where(a < 0.5, 0.75 - a**2, np.where(a < 1.5, 0.5 * (1.5 - a) ** 2, 0.0))
+
+
+def test_quadratic_basis_matches_brute_force():
+    m = BSplineModel.on_axes([(-1.5, 1.5), (-1.0, 1.0), (-0.5, 1.0)], [0.5, 0.4, 0.3], (False,) * 3, degree=2)
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=m.n_basis)
+    mw = BSplineModel(m.lo, m.spacing, m.shape, w_v=w, degree=2)
+    x = np.c_[rng.uniform(-1.5, 1.5, 100), rng.uniform(-1, 1, 100), rng.uniform(-0.5, 1.0, 100)]
+    lo, h = np.asarray(m.lo, np.float64), np.asarray(m.spacing, np.float64)
+    axes = [lo[k] + h[k] * (np.arange(s) + 0.5) for k, s in enumerate(m.shape)]  # quadratic nodes sit mid-cell
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    B = np.prod(_beta2((x[:, None, :] - nodes[None]) / h), -1)
+    np.testing.assert_allclose(np.asarray(mw.value(jnp.asarray(x, jnp.float32))), B @ w, atol=5e-5)
+    idx, Bl = m.local_features(jnp.asarray(x, jnp.float32))
+    assert idx.shape == (100, 27)
+    g = np.asarray(mw.grad_value(jnp.asarray(x, jnp.float32)))
+    gj = np.asarray(jax.vmap(jax.grad(mw.value1))(jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(g, gj, atol=1e-4)
+
+
+def test_periodic_axis_ties_make_v_periodic():
+    m = BSplineModel.on_axes([(-2.0, 2.0), (-2.0, 2.0), (-PI, PI)], [0.5, 0.5, 0.8], (False, False, True), degree=2)
+    P = m.period[2]
+    assert P == 8 and m.shape[2] == P + 2
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=m.shape)
+    tied = w.copy()
+    tied[..., P:] = tied[..., :2]  # the last two heading nodes repeat the first two one period on
+    pos = rng.uniform(-1.5, 1.5, (50, 2))
+    eps = 1e-4
+    a = jnp.asarray(np.c_[pos, np.full(50, PI - eps)], jnp.float32)
+    b = jnp.asarray(np.c_[pos, np.full(50, -PI + eps)], jnp.float32)
+    for weights, periodic in ((tied, True), (w, False)):
+        mm = BSplineModel(m.lo, m.spacing, m.shape, w_v=weights.reshape(-1), period=m.period, degree=2)
+        gap = float(jnp.max(jnp.abs(mm.value(a) - mm.value(b))))
+        assert (gap < 1e-3) == periodic, gap
+    # the QP penalty's tie term vanishes on tied weights and not on others
+    with jax.enable_x64(True):
+        mm = BSplineModel(m.lo, m.spacing, m.shape, period=m.period, degree=2, tie=1e4)
+        H = np.asarray(mm.qp_penalty(1.0, 0.0).dense()) - np.eye(mm.n_basis)  # the tie term alone
+    assert abs(tied.reshape(-1) @ H @ tied.reshape(-1)) < 1e-6 * (w.reshape(-1) @ H @ w.reshape(-1))
+    with pytest.raises(ValueError, match="last axis"):
+        BSplineModel.on_axes([(-PI, PI), (-2.0, 2.0)], [0.8, 0.5], (True, False))
+
+
+# --------------------------------------------------------------------------- the linear actor fit
+
+
+@pytest.mark.parametrize("cg", [0, 200])
+def test_linear_actor_recovers_a_known_policy(cg):
+    """A_critic = 1/2 |u - u*(x)|_R^2 + c(x) exactly, u* and c affine (a B-spline holds them exactly):
+    the one-solve fit returns u*, directly and by conjugate gradients."""
+    R = jnp.diag(jnp.asarray([1.0, 0.1]))
+    m = BSplineModel.on_axes([(-2.0, 2.0), (-2.0, 2.0)], [0.5, 0.5], (False, False), degree=2)
+    rng = np.random.default_rng(2)
+    model = m.with_heads(critic_head=jnp.asarray(rng.normal(size=m.n_basis), jnp.float32) * 0.1)
+    N = 6000
+    x = jnp.asarray(rng.uniform(-1.9, 1.9, (N, 2)), jnp.float32)
+    u = jnp.asarray(rng.normal(size=(N, 2)) * [1.0, 3.0], jnp.float32)
+    xdot = jnp.asarray(rng.normal(size=(N, 2)), jnp.float32)
+    us = jnp.stack([0.3 * x[:, 0] - 0.2, -0.5 * x[:, 1] + 0.1 * x[:, 0]], 1)
+    c = 0.2 + 0.05 * x[:, 0]
+    du = u - us
+    a_target = 0.5 * jnp.einsum("ni,ij,nj->n", du, R, du) + c
+    lam = 0.1
+    cost = a_target - jnp.sum(model.grad_value(x) * xdot, -1) + lam * model.value(x)
+    tr = Transition(x=x, u=u, xdot=xdot, x_next=x, cost=cost, terminated=jnp.zeros(N, bool),
+                    truncated=jnp.zeros(N, bool))
+    task = Task(Cost(0.5, R), jnp.float32(lam))
+    mu_u, rms = jax.jit(lambda m, t: actor_linear(m, t, task, cg, damping=1e-6))(model, tr)
+    fitted = model.with_heads(actor_head=mu_u).policy(x)
+    err = jnp.abs(fitted - us)
+    assert float(jnp.mean(err)) < 1e-4 and float(jnp.max(err)) < 1e-2  # float32 solve; the worst at the rim
+    assert float(rms) < 1e-3
+    # c(x) is free: on data whose minimum over u is zero (c = 1/2 u*^T R u*, a critic with no HJB
+    # residual) the same fit returns the same policy
+    c0 = 0.5 * jnp.einsum("ni,ij,nj->n", us, R, us)
+    mu0, _ = jax.jit(lambda m, t: actor_linear(m, t, task, cg, damping=1e-6))(model, tr._replace(cost=cost - c + c0))
+    assert float(jnp.mean(jnp.abs(model.with_heads(actor_head=mu0).policy(x) - us))) < 1e-4
+
+
+# --------------------------------------------------------------------------- the config
+
+
+def test_robot_config_composes_and_bad_robots_are_refused():
+    from hjb_jax import config as C
+    from hjb_jax.cli.train import train_config
+
+    cfg, d = train_config(["robot=unicycle", "reference=none"])
+    assert cfg.robot.name == "unicycle" and cfg.model.type == "bspline" and cfg.model.degree == 2
+    assert d["out_dir"].endswith("rectangle-bspline-unicycle-s0")
+    b = C.build(C.validate(cfg))
+    assert b.model.d == 3 and b.model.period == (0, 0, 8)
+    np.testing.assert_allclose(np.asarray(b.env.cost.R), np.diag([1.0, 0.1]))
+    assert train_config([])[1]["out_dir"] == "outputs/train/rectangle-gp-s0"  # the point mass's name kept
+    for over, msg in ((["robot.name=tank"], "robot must be one of"),
+                      (["robot=unicycle", "robot.r_omega=0"], "robot.r_omega must be > 0"),
+                      (["robot=unicycle", "model=gp"], "dense GP, 2-D only"),
+                      (["robot=double_integrator", "model=mlp"], "model.type=mlp takes a 2-D state"),
+                      (["env.speed_max=0"], "env.speed_max")):
+        cfg, _ = train_config(over)
+        with pytest.raises(ConfigError, match=msg):
+            C.validate(cfg)
