@@ -21,10 +21,13 @@ import math
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax import config as C
+from hjb_jax.baselines.task import input_map, observation_spec
 from hjb_jax.element import env as envlib
+from hjb_jax.element.robots import Robot, SingleIntegrator
 from hjb_jax.models.ppo import PPOModel
 
 
@@ -43,27 +46,44 @@ def _layers(variables) -> tuple[list, list]:
     return [np.asarray(p[n]["kernel"]) for n in names], [np.asarray(p[n]["bias"]) for n in names]
 
 
+def robot_layout(robot: Robot | None) -> dict:
+    """The ``PPOModel`` keywords that make it observe and act like the env of ``robot``: the
+    observation layout (``obs_source``, ``obs_kind``; an angle as ``(cos, sin)``) and the input map
+    into the robot's input ball. ``None``: the single integrator."""
+    robot = SingleIntegrator() if robot is None else robot
+    source, kind = observation_spec(robot)
+    return {"obs_source": source, "obs_kind": kind, "input_map": np.asarray(input_map(robot))}
+
+
 def export_brax(params, u_max: float, reward_scaling: float, activation: str,
-                normalize_observations: bool) -> PPOModel:
-    """A ``PPOModel`` from brax's ``(normalizer_params, policy_params, value_params)``."""
+                normalize_observations: bool, robot: Robot | None = None) -> PPOModel:
+    """A ``PPOModel`` from brax's ``(normalizer_params, policy_params, value_params)``, trained on the
+    env of ``robot`` (``None``: the single integrator); it takes the robot's states (N, d)."""
     norm, pol, val = params
+    layout = robot_layout(robot)
     if normalize_observations:
         mean, std = np.asarray(norm.mean), np.asarray(norm.std)
     else:
-        mean, std = np.zeros(2, np.float32), np.ones(2, np.float32)
+        k = layout["obs_source"].shape[0]
+        mean, std = np.zeros(k, np.float32), np.ones(k, np.float32)
     vw, vb = _layers(val)
     pw, pb = _layers(pol)
-    return PPOModel(mean, std, vw, vb, pw, pb, u_max, reward_scaling, activation, "tanh")
+    return PPOModel(mean, std, vw, vb, pw, pb, u_max, reward_scaling, activation, "tanh", **layout)
 
 
-def checkpoint_metrics(model, refgrid) -> dict[str, float]:
-    """Policy cosine / vector error and V error of ``model`` on the reference grid."""
+def checkpoint_metrics(model, refgrid, robot: Robot | None = None) -> dict[str, float]:
+    """Policy cosine / vector error and V error of ``model`` on the reference grid; the policy is
+    compared in the scaled inputs ``R^(1/2) u`` of ``robot`` (as ``metrics.json`` does for robots)."""
     from hjb_jax.reference.exact import metrics
 
     if refgrid is None:
         return {}
     grid, Vr, ur = refgrid
-    m = metrics(model.value(grid), model.policy(grid), Vr, ur)
+    u = model.policy(grid)
+    if robot is not None and not envlib._euclidean(robot):
+        L = jnp.linalg.cholesky(robot.R).T
+        u, ur = u @ L.T, ur @ L.T
+    m = metrics(model.value(grid), u, Vr, ur)
     return {k: float(m[k]) for k in ("policy_cosine", "policy_rel_error", "value_rel_rmse")}
 
 
@@ -73,7 +93,8 @@ def train_ppo(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
 
     Args:
         p: ``trainer.ppo``: brax's arguments.
-        env_params: the element task with ``u_bound = u_max`` (or ``trainer.ppo.action_bound``).
+        env_params: the element task for any robot, with ``u_bound = u_max`` (or
+            ``trainer.ppo.action_bound``); the model takes that robot's states (N, d).
         discount: lambda (the reward's discounting, see :func:`discounting`).
         seed: brax's seed.
         progress: print one line per brax evaluation point.
@@ -98,6 +119,7 @@ def train_ppo(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
                                 value_hidden_layer_sizes=tuple(p.value_hidden),
                                 activation=ACTIVATIONS[p.activation])
     u_max = float(env_params.u_bound)
+    robot = env_params.robot
     rows: dict[int, dict] = {}  # by env step; brax calls the two hooks in either order
     t0 = [time.perf_counter()]
 
@@ -111,9 +133,9 @@ def train_ppo(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
                   flush=True)
 
     def on_params(step, make_policy, params):
-        model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations)
+        model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations, robot)
         r = row(step)
-        r.update(walltime=time.perf_counter() - t0[0], **checkpoint_metrics(model, refgrid))
+        r.update(walltime=time.perf_counter() - t0[0], **checkpoint_metrics(model, refgrid, robot))
         report(r)
 
     def on_progress(step, metrics):
@@ -135,7 +157,7 @@ def train_ppo(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
         progress_fn=on_progress, policy_params_fn=on_params)
     jax.block_until_ready(params)
     train_seconds = time.perf_counter() - t0[0]
-    model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations)
+    model = export_brax(params, u_max, p.reward_scaling, p.activation, p.normalize_observations, robot)
     rows = [rows[k] for k in sorted(rows)]
     hist = {"train_seconds": train_seconds, "env_steps": int(rows[-1]["step"] if rows else p.num_timesteps)}
     for k in ("step", "walltime", "eval_return", "loss", "policy_cosine", "policy_rel_error",

@@ -32,14 +32,20 @@ def _linears(seq) -> list:
     return [m for m in seq.modules() if isinstance(m, torch.nn.Linear)]
 
 
-def export_sb3(model, u_max: float, activation: str) -> PPOModel:
-    """A ``PPOModel`` from an SB3 ``PPO`` with an ``MlpPolicy`` (separate pi / vf nets)."""
+def export_sb3(model, u_max: float, activation: str, robot=None) -> PPOModel:
+    """A ``PPOModel`` from an SB3 ``PPO`` with an ``MlpPolicy`` (separate pi / vf nets), trained on
+    the gymnasium env of ``robot`` (``None``: the single integrator)."""
+    from hjb_jax.baselines.ppo import robot_layout
+
     pol = model.policy
     pi = _linears(pol.mlp_extractor.policy_net) + [pol.action_net]
     vf = _linears(pol.mlp_extractor.value_net) + [pol.value_net]
     w = lambda layers: [lin.weight.detach().cpu().numpy().T for lin in layers]  # noqa: E731
     b = lambda layers: [lin.bias.detach().cpu().numpy() for lin in layers]  # noqa: E731
-    return PPOModel(np.zeros(2), np.ones(2), w(vf), b(vf), w(pi), b(pi), u_max, 1.0, activation, "clip")
+    layout = robot_layout(robot)
+    k = layout["obs_source"].shape[0]
+    return PPOModel(np.zeros(k), np.ones(k), w(vf), b(vf), w(pi), b(pi), u_max, 1.0, activation, "clip",
+                    **layout)
 
 
 def train_sb3(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, seed: int, refgrid=None,
@@ -68,6 +74,7 @@ def train_sb3(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
                                "activation_fn": act},
                 seed=seed, device="cpu", verbose=0)
     u_max = float(env_params.u_bound)
+    robot = env_params.robot
     rows: list[dict] = []
     every = max(n_batch, p.num_timesteps // p.num_evals)
     t0 = time.perf_counter()
@@ -83,7 +90,7 @@ def train_sb3(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
         def _on_rollout_start(self) -> None:
             if self.num_timesteps >= self.next:
                 self.next += every
-                m = checkpoint_metrics(export_sb3(self.model, u_max, p.activation), refgrid)
+                m = checkpoint_metrics(export_sb3(self.model, u_max, p.activation, robot), refgrid, robot)
                 ep = [e["r"] for e in self.model.ep_info_buffer] if self.model.ep_info_buffer else []
                 r = {"step": int(self.num_timesteps), "walltime": time.perf_counter() - t0,
                      "eval_return": float(np.mean(ep)) if ep else np.nan, "loss": np.nan, **m}
@@ -95,9 +102,9 @@ def train_sb3(p: C.PPOConfig, env_params: envlib.EnvParams, discount: float, see
 
     agent.learn(total_timesteps=p.num_timesteps, callback=Checkpoints())
     train_seconds = time.perf_counter() - t0
-    model = export_sb3(agent, u_max, p.activation)
+    model = export_sb3(agent, u_max, p.activation, robot)
     rows.append({"step": int(agent.num_timesteps), "walltime": train_seconds, "loss": np.nan,
-                 **checkpoint_metrics(model, refgrid)})
+                 **checkpoint_metrics(model, refgrid, robot)})
     hist = {"train_seconds": train_seconds, "env_steps": int(agent.num_timesteps)}
     for k in ("step", "walltime", "eval_return", "loss", "policy_cosine", "policy_rel_error",
               "value_rel_rmse"):

@@ -84,7 +84,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if robot.state_dim > 2 and m.type == "gp":
         raise ConfigError(f"model.type=gp is the dense GP, 2-D only: robot={cfg.robot.name} has a "
                           f"{robot.state_dim}-D state (use model=bspline, the sparse critic)")
-    if robot.state_dim > 2 and m.type in ("mlp", "ppo"):
+    if robot.state_dim > 2 and m.type == "mlp":  # model.type=ppo takes any robot's state (baselines.task)
         raise ConfigError(f"model.type={m.type} takes a 2-D state today: robot={cfg.robot.name} has a "
                           f"{robot.state_dim}-D state (use model=bspline)")
     check_nonneg("model.smoothness", m.smoothness)
