@@ -172,3 +172,36 @@ def test_robot_config_composes_and_bad_robots_are_refused():
         cfg, _ = train_config(over)
         with pytest.raises(ConfigError, match=msg):
             C.validate(cfg)
+
+
+# --------------------------------------------------------------------------- small training runs
+
+
+@pytest.mark.parametrize("robot, over, bar", [
+    # measured (seed 0, 2-core CPU) against the d-D grid reference: unicycle (100k transitions, 8
+    # heading nodes) V rel. RMSE 0.049, cosine 0.807, below the heading-blind 0.088 (with 50k:
+    # 0.134, above it); double integrator (50k, position nodes every 1 m) 0.176, cosine 0.906
+    ("unicycle", ["trainer.n_envs=2000", "model.heading_spacing=0.8"], (0.06, 0.77)),
+    ("double_integrator", ["trainer.n_envs=1000", "model.knot_spacing=1.0"], (0.25, 0.85)),
+])
+def test_small_robot_run_meets_its_bar_and_round_trips(tmp_path, robot, over, bar):
+    """hjb-train robot=... end to end, CI-sized: metrics.json against the robot's grid reference, a
+    primitive that reloads as the same robot and gives the run's own figures again, figures drawn."""
+    from hjb_jax import load_primitive
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.reference.choice import choose_reference
+    from hjb_jax.runs.pipeline import _robot_metrics, run
+
+    cfg, d = train_config([f"robot={robot}", "progress=false", *over])
+    m = run(cfg, tmp_path, resolved=d)
+    assert m["reference"] == "grid_nd" and m["robot"] == robot and m["qp_converged"] == 1.0
+    assert m["value_rel_rmse"] <= bar[0], m
+    assert m["policy_cosine"] >= bar[1], m
+    if robot == "unicycle":
+        assert m["value_rel_rmse"] < m["heading_blind_rel_rmse"] < 0.15  # the heading is learned
+    prim = load_primitive(tmp_path)
+    assert prim.robot.name == robot and prim.model.d == prim.robot.state_dim
+    assert (tmp_path / "value.png").is_file() and (tmp_path / "policy.png").is_file()
+    ref = choose_reference(prim.shape, prim.velocity, prim.cost, prim.discount, robot=prim.robot)
+    again = _robot_metrics(prim, ref, 5.0)
+    assert again["value_rel_rmse"] == pytest.approx(m["value_rel_rmse"], rel=1e-3)

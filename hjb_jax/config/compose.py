@@ -5,17 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from hjb_jax.checks import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
+from hjb_jax.config.schema import RobotConfig
 from hjb_jax.scenarios.street import StreetCrossing, validate_street_crossing
-
-
-@dataclass
-class RobotConfig:
-    """The agent's robot (``hjb_jax.element.robots.robot_from_name``): ``robot=single_integrator``
-    (default), ``robot=unicycle`` (with ``robot.r_omega``, the turning cost, > 0) or
-    ``robot=double_integrator``."""
-
-    name: str = "single_integrator"
-    r_omega: float = 0.1
 
 
 @dataclass

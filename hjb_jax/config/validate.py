@@ -106,7 +106,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if (t.rule in ("ppo", "sb3_ppo")) != (m.type == "ppo"):
         raise ConfigError(f"model.type = ppo goes with trainer.rule = ppo or sb3_ppo (got model.type "
                           f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train trainer=ppo "
-                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo")
+                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo"
+                          + ("; a robot other than the point mass picks model=bspline, so add model=ppo"
+                             if t.rule in ("ppo", "sb3_ppo") and cfg.robot.name != "single_integrator" else ""))
     if t.rule in ("ppo", "sb3_ppo"):
         validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
     for k in ("epochs", "n_envs", "n_steps", "chunk"):

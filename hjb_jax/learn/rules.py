@@ -66,6 +66,8 @@ class SubsolutionSettings:
             residual, ``hjb_jax.learn.subsolution.actor_linear``).
         actor_cg_iters: ``actor=linear``: 0 solves directly; > 0 runs that many conjugate-gradient
             steps instead (matrix-free, for 3-D and 4-D grids).
+        midpoint: read every row at the middle of its step (``subsolution.midpoints``): second
+            order in ``dt`` for a robot whose velocity turns within a step (the unicycle).
     """
 
     ridge: float = 1e-3
@@ -77,6 +79,7 @@ class SubsolutionSettings:
     working_rounds: int = 8
     actor: str = "lm"
     actor_cg_iters: int = 0
+    midpoint: bool = False
 
 
 @dataclass

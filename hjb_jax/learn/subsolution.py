@@ -203,6 +203,22 @@ def actor_linear(model: LinearHeads, tr, task, cg_iters: int = 0, damping: float
     return theta[:, :m], jnp.sqrt(jnp.mean(r**2))
 
 
+def midpoints(tr):
+    """``tr`` with each state moved to the middle of its step, ``x + (x_next - x) / 2``.
+
+    The rows read ``grad V . xdot`` with ``xdot`` the finite difference over the step: exact at any
+    point for the single integrator (its velocity is constant over a step), but for a robot whose
+    velocity turns within the step (a unicycle at ``omega``) the difference quotient is the velocity
+    at the step's middle, rotated by ``omega dt / 2`` from the one at its start (0.15 rad at
+    ``omega = 3``, ``dt = 0.1``). Read at the midpoint the row is second-order accurate. A
+    coordinate that jumps by more than pi in one step has wrapped (a heading crossing +-pi): its
+    difference is taken modulo 2 pi. The midpoint of a heading near the seam may lie up to half a
+    step past +-pi, where the periodic basis still holds it."""
+    d = tr.x_next - tr.x
+    d = jnp.where(jnp.abs(d) > jnp.pi, d - 2 * jnp.pi * jnp.round(d / (2 * jnp.pi)), d)
+    return tr._replace(x=tr.x + 0.5 * d)
+
+
 def _actor(model, tr, task, s):
     if s.actor == "linear":
         return actor_linear(model, tr, task, s.actor_cg_iters)
@@ -214,6 +230,8 @@ def subsolution_fit(model: LinearHeads, tr, task, s):
 
     Returns ``(model, info)``: the model with both heads replaced, and the QP diagnostics.
     """
+    if s.midpoint:
+        tr = midpoints(tr)
     # counts: visited states per basis function, from the QP's own feature rows
     mu_v, res, counts = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts,
                                   s.working_set, s.working_rounds)

@@ -31,9 +31,32 @@ def _grid(radius, n):
     return X, Y, np.stack([X.ravel(), Y.ravel()], -1)
 
 
-def value_contours(ax, prim, radius=5.0, n=121, title=None, levels=20):
+def _states(prim, P, extra):
+    """Positions ``P`` (N, 2) as states of the primitive's robot, the coordinates past the position
+    fixed at ``extra`` (a heading, or a relative velocity): (N, n)."""
+    n = int(prim.robot.state_dim)
+    if n == 2:
+        return jnp.asarray(P)
+    e = np.broadcast_to(np.asarray(extra, np.float32), (P.shape[0], n - 2))
+    return jnp.asarray(np.concatenate([P, e], 1))
+
+
+def slices(prim) -> list[tuple[np.ndarray, str]]:
+    """The slices a figure of a robot with d > 2 shows: ``(extra coordinates, label)``; for the
+    single integrator one slice with none."""
+    rob = prim.robot
+    if rob.state_dim == 2:
+        return [(np.zeros(0), "")]
+    if all(rob.periodic[2:]):
+        return [(np.full(rob.state_dim - 2, a), f"heading {lab}")
+                for a, lab in ((0.0, "0"), (np.pi / 2, "pi/2"), (-np.pi, "pi"), (-np.pi / 2, "-pi/2"))]
+    return [(np.asarray(w, np.float32), f"rel. velocity {tuple(w)}")
+            for w in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))]
+
+
+def value_contours(ax, prim, radius=5.0, n=121, title=None, levels=20, extra=()):
     X, Y, P = _grid(radius, n)
-    V = np.asarray(prim.value(jnp.asarray(P))).reshape(X.shape)
+    V = np.asarray(prim.value(_states(prim, P, extra))).reshape(X.shape)
     mask = (np.linalg.norm(P, axis=1) > radius).reshape(X.shape) | np.asarray(
         prim.shape.sdf(jnp.asarray(P)) <= 0).reshape(X.shape)
     V = np.ma.array(V, mask=mask)
@@ -45,11 +68,18 @@ def value_contours(ax, prim, radius=5.0, n=121, title=None, levels=20):
     return cs
 
 
-def policy_field(ax, prim, radius=5.0, n=21, title=None):
+def policy_field(ax, prim, radius=5.0, n=21, title=None, extra=()):
+    """The u* field; for the unicycle the position rate ``v (cos th, sin th)`` it drives (its input is
+    ``(v, omega)``), for the double integrator the acceleration."""
     X, Y, P = _grid(radius, n)
     keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(prim.shape.sdf(jnp.asarray(P)) > 0)
     P = P[keep]
-    U = np.asarray(prim.policy(jnp.asarray(P)))
+    S = _states(prim, P, extra)
+    U = np.asarray(prim.policy(S))
+    if any(prim.robot.periodic):
+        import jax
+
+        U = np.asarray(jax.vmap(lambda x, u: (prim.robot.g(x) @ u)[:2])(S, jnp.asarray(U)))
     sp = np.linalg.norm(U, axis=1)
     q = ax.quiver(P[:, 0], P[:, 1], U[:, 0], U[:, 1], sp, cmap="plasma", angles="xy")
     _draw_element(ax, prim.shape)
@@ -65,20 +95,25 @@ def policy_field(ax, prim, radius=5.0, n=21, title=None):
 
 
 def primitive_figures(prim, out_dir, eval_radius=5.0) -> list[Path]:
-    """Write ``value.png``, ``policy.png`` and ``setup.png`` into ``out_dir``."""
+    """Write ``value.png``, ``policy.png`` and ``setup.png`` into ``out_dir`` (for a robot with d > 2,
+    four slices side by side: headings 0, pi/2, pi, -pi/2, or four relative velocities)."""
     plt = _plt()
     out = Path(out_dir)
     paths = []
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    cs = value_contours(ax, prim, eval_radius)
-    fig.colorbar(cs, ax=ax)
+    cuts = slices(prim)
+    k = len(cuts)
+    fig, axs = plt.subplots(1, k, figsize=(5.5 * k, 5), squeeze=False)
+    for ax, (extra, lab) in zip(axs[0], cuts):
+        cs = value_contours(ax, prim, eval_radius, extra=extra, title=f"V, {lab}" if lab else None)
+        fig.colorbar(cs, ax=ax)
     fig.tight_layout()
     paths.append(out / "value.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    q = policy_field(ax, prim, eval_radius)
-    fig.colorbar(q, ax=ax, label="|u*|")
+    fig, axs = plt.subplots(1, k, figsize=(5.5 * k, 5), squeeze=False)
+    for ax, (extra, lab) in zip(axs[0], cuts):
+        q = policy_field(ax, prim, eval_radius, extra=extra, title=f"u*, {lab}" if lab else None)
+        fig.colorbar(q, ax=ax, label="|u*|")
     fig.tight_layout()
     paths.append(out / "policy.png")
     fig.savefig(paths[-1], dpi=110)

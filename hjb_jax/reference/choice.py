@@ -87,7 +87,10 @@ def _robot_reference(shape, velocity, cost, discount, method, robot, speed_max):
         return None
     if method not in ("auto", "grid"):
         raise ValueError(f"reference={method} has no {robot.name} solver (auto or grid: the d-D grid)")
-    axes = default_axes(robot, speed_max=float(speed_max))
+    # The 4-D grid at the 3-D one's spacing would hold 475,000 nodes (5 GB of landing stencils):
+    # 41 positions and 11 speeds per axis keep it at 203,000 (2 GB).
+    extra = dict(n=41, n_speed=11) if robot.state_dim > 3 else {}
+    axes = default_axes(robot, speed_max=float(speed_max), **extra)
     sol = grid_solve_nd(robot, shape, np.asarray(velocity, np.float32), float(cost.q), float(discount), axes=axes)
     if not bool(sol.converged):
         import warnings

@@ -18,8 +18,8 @@ import numpy as np
 
 from hjb_jax import config as C
 from hjb_jax.element import env as envlib
-from hjb_jax.element.cost import Cost
 from hjb_jax.element import geometry
+from hjb_jax.element.cost import Cost
 from hjb_jax.learn.diagnostics import hjb_residual
 from hjb_jax.learn.train import TrainingDiverged, init_state, resolve_batch_method, stack, train, unstack
 from hjb_jax.primitive.core import Primitive, save_primitive

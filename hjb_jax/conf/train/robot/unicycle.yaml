@@ -2,8 +2,13 @@
 # The unicycle, state (x, y, theta), input (v, omega), cost 1/2 (v^2 + r_omega omega^2) + q
 # (MATH.md section 8). A 3-D state: the sparse critic (the dense GP is 2-D only), on a quadratic
 # B-spline grid (27 weights per point instead of 64: the Newton matrix costs 5x less to form and
-# 3x less to factor), position nodes every 0.5 m, heading nodes every 2 pi / 8, and the actor by
-# one linear least-squares solve (trainer.subsolution.actor=linear). A command-line model=... wins.
+# 3x less to factor), position nodes every 0.5 m, heading nodes every 2 pi / 16, the rows read at
+# each step's midpoint (the heading turns within a step), and the actor by one linear least-squares
+# solve (trainer.subsolution.actor=linear). Measured on the static rectangle (discount 0.1, seed 0,
+# against the 3-D grid reference; 2-core CPU): 8 heading nodes, exploration margin 2, 100k
+# transitions gave V rel. RMSE 0.072 (V high by 0.08: the sparse input samples of a 3-D grid);
+# margin 1.2: 0.049; 16 heading nodes, 200k transitions: 0.039; with midpoint rows 0.035, policy
+# cosine 0.875, 70 s wall. A command-line model=... wins.
 defaults:
   - override /model: bspline
 
@@ -12,9 +17,12 @@ robot:
 model:
   degree: 2
   knot_spacing: 0.5
-  heading_spacing: 0.8
+  heading_spacing: 0.4
   refine: 1.0
+env:
+  explore_margin: 1.2   # |u*|_R <= sqrt(2 q) (static): a tighter disc leaves fewer inputs far from u*
 trainer:
-  n_envs: 2000
+  n_envs: 4000
   subsolution:
     actor: linear
+    midpoint: true
