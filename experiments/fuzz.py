@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax.compose import composer as Cm
+from hjb_jax.compose.frames import to_element_frame
 from hjb_jax.element.geometry import Rectangle
 from hjb_jax.primitive.core import load_primitive
 from hjb_jax.primitive.exact import exact_primitive
@@ -147,7 +148,7 @@ def rollout(comp, start, goal, p0, vel, heading, half, horizon: int):
     """One episode; ``lax.scan`` over ``horizon`` steps. Pure."""
 
     def clearance(pos, cars):
-        return jnp.min(_sdf_rect(Cm.to_element_frame(pos, cars, heading), half), initial=jnp.inf) - AGENT_RADIUS
+        return jnp.min(_sdf_rect(to_element_frame(pos, cars, heading), half), initial=jnp.inf) - AGENT_RADIUS
 
     def body(carry, k):
         pos, status = carry

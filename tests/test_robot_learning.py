@@ -161,7 +161,7 @@ def test_robot_config_composes_and_bad_robots_are_refused():
     assert cfg.robot.name == "unicycle" and cfg.model.type == "bspline" and cfg.model.degree == 2
     assert d["out_dir"].endswith("rectangle-bspline-unicycle-s0")
     b = C.build(C.validate(cfg))
-    assert b.model.d == 3 and b.model.period == (0, 0, 8)
+    assert b.model.d == 3 and b.model.period == (0, 0, 16)  # heading nodes every 2 pi / 16
     np.testing.assert_allclose(np.asarray(b.env.cost.R), np.diag([1.0, 0.1]))
     assert train_config([])[1]["out_dir"] == "outputs/train/rectangle-gp-s0"  # the point mass's name kept
     for over, msg in ((["robot.name=tank"], "robot must be one of"),
@@ -177,6 +177,7 @@ def test_robot_config_composes_and_bad_robots_are_refused():
 # --------------------------------------------------------------------------- small training runs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot, over, bar", [
     # measured (seed 0, 2-core CPU) against the d-D grid reference: unicycle (100k transitions, 8
     # heading nodes) V rel. RMSE 0.049, cosine 0.807, below the heading-blind 0.088 (with 50k:
@@ -205,3 +206,46 @@ def test_small_robot_run_meets_its_bar_and_round_trips(tmp_path, robot, over, ba
     ref = choose_reference(prim.shape, prim.velocity, prim.cost, prim.discount, robot=prim.robot)
     again = _robot_metrics(prim, ref, 5.0)
     assert again["value_rel_rmse"] == pytest.approx(m["value_rel_rmse"], rel=1e-3)
+
+
+def test_tiny_unicycle_run_learns_the_heading(tmp_path):
+    """CI-sized (the slow suite runs the 100k version above): 25k transitions on a coarse 3-D grid
+    (3,240 weights), against the 3-D grid reference. Measured V rel. RMSE 0.216, cosine 0.662 (at
+    this budget no better than the heading-blind 0.088: the end-to-end path is what is checked
+    here); the bar is 0.3 and 0.55, and the figures a run writes for a 3-D primitive are drawn."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["robot=unicycle", "progress=false", "trainer.n_envs=500", "model.knot_spacing=0.7",
+                           "model.heading_spacing=0.8"])
+    m = run(cfg, tmp_path, resolved=d)
+    assert m["reference"] == "grid_nd" and m["state_dim"] == 3 and m["qp_converged"] == 1.0
+    assert m["value_rel_rmse"] <= 0.3 and m["policy_cosine"] >= 0.55, m
+    assert (tmp_path / "value.png").is_file()
+
+
+def test_tiny_double_integrator_run_heads_for_the_element(tmp_path):
+    """CI-sized, without the 4-D reference (its solve alone is ~20 s; the slow suite has it): 25k
+    transitions on a 1 m grid. At rest, far from the element, the learned acceleration points at it
+    (mean cosine with the direction to the nearest boundary point; measured 0.988, bar 0.8), and V
+    lies in [0, q / lambda] there (measured 1.45 to 2.26)."""
+    from hjb_jax import load_primitive
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["robot=double_integrator", "progress=false", "trainer.n_envs=500",
+                           "model.knot_spacing=1.0", "model.speed_spacing=1.0", "reference=none", "figures=false"])
+    m = run(cfg, tmp_path, resolved=d)
+    assert m["reference"] == "none" and m["qp_converged"] == 1.0
+    prim = load_primitive(tmp_path)
+    assert prim.robot.name == "double_integrator"
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(-PI, PI, 200)
+    p = np.c_[4.0 * np.cos(ang), 4.0 * np.sin(ang)]
+    x = jnp.asarray(np.c_[p, np.zeros((200, 2))], jnp.float32)
+    V, a = prim.model.value_policy(x)
+    q = jnp.asarray(p, jnp.float32)
+    target = prim.shape.closest_point(q) - q
+    cos = jnp.sum(a * target, 1) / (jnp.linalg.norm(a, axis=1) * jnp.linalg.norm(target, axis=1))
+    assert float(jnp.mean(cos)) >= 0.8
+    assert float(jnp.min(V)) >= -0.05 and float(jnp.max(V)) <= 0.5 / 0.1
