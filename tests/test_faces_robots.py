@@ -160,6 +160,7 @@ def test_exported_model_observes_and_acts_like_the_env():
     assert np.all(np.einsum("ni,ij,nj->n", u, np.asarray(p.robot.R), u) <= 1.0 + 1e-5)
 
 
+@pytest.mark.slow  # 44 s of brax compilation and training: the suite's budget is about 10 minutes
 def test_tiny_brax_ppo_run_for_the_unicycle(tmp_path):
     """hjb-train's pipeline with robot=unicycle trainer=ppo (a few thousand steps): the primitive
     round-trips through disk and its value / policy take 3-D states."""
