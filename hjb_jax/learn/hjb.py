@@ -55,13 +55,16 @@ class Advantages(NamedTuple):
     value: Float[Array, " N"]
 
 
+def critic_advantage(model, tr: Transition, discount) -> tuple[Float[Array, " N"], Float[Array, " N"]]:
+    """``(A_critic, V)`` of Eq. (6) on a flat batch: ``C + grad V . xdot - lambda V``, each (N,)."""
+    V = model.value(tr.x)
+    return tr.cost + jnp.sum(model.grad_value(tr.x) * tr.xdot, -1) - discount * V, V
+
+
 def advantages(model, tr: Transition, cost: Cost, discount) -> Advantages:
     """Eq. (6) advantages on a flat batch of transitions (leaves (N, ...))."""
-    V = model.value(tr.x)
-    gV = model.grad_value(tr.x)
-    us = model.policy(tr.x)
-    a_critic = tr.cost + jnp.sum(gV * tr.xdot, -1) - discount * V
-    a_actor = cost.quad(tr.u, us)
+    a_critic, V = critic_advantage(model, tr, discount)
+    a_actor = cost.quad(tr.u, model.policy(tr.x))
     return Advantages(actor=a_actor, critic=a_critic, value=V)
 
 

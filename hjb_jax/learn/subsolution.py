@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from hjb_jax.learn.hjb import critic_advantage
 from hjb_jax.learn.ipm import add_identity, solve_qp, solve_qp_working_set, spd_solver, trace
 from hjb_jax.models.base import LinearHeads
 from hjb_jax.models.rows import DenseRows, combine, concat_rows
@@ -125,9 +126,7 @@ def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
         max_points = max(12000, 8 * model.actor_weights().shape[0])
     tr = jax.tree.map(lambda a: a[:max_points], tr)
     R = task.cost.R
-    V = model.value(tr.x)
-    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
-    a_critic = tr.cost + gV - task.discount * V
+    a_critic, _ = critic_advantage(model, tr, task.discount)
     J = model.actor_rows(tr.x)
     n = model.actor_weights().shape[0]
 
@@ -178,9 +177,7 @@ def actor_linear(model: LinearHeads, tr, task, cg_iters: int = 0, damping: float
     tr = jax.tree.map(lambda a: a[:max_points], tr)
     R = task.cost.R
     m = tr.u.shape[1]
-    V = model.value(tr.x)
-    gV = jnp.sum(model.grad_value(tr.x) * tr.xdot, -1)
-    a_critic = tr.cost + gV - task.discount * V
+    a_critic, _ = critic_advantage(model, tr, task.discount)
     t = a_critic - 0.5 * jnp.einsum("ni,ij,nj->n", tr.u, R, tr.u)
     g = jnp.concatenate([-(tr.u @ R.T), jnp.ones_like(t)[:, None]], 1)  # (N, m + 1)
     Jr = model.actor_rows(tr.x).outer(g)  # columns j (m + 1) + c: mu_u[j, c] for c < m, mu_c[j] last

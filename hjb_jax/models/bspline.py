@@ -159,14 +159,8 @@ def grid_for(radius: float, spacing: float, d: int = 2, warp: Warp | None = None
     """
     if not (spacing > 0 and radius > 0 and d >= 1):
         raise ValueError(f"model.spacing and the domain radius must be > 0 and d >= 1 (got {spacing}, {radius}, {d})")
-    ends = np.asarray([[-radius] * d, [radius] * d], np.float64)
-    if warp is not None:
-        if len(warp.lo) != d:
-            raise ValueError(f"model warp has {len(warp.lo)} axes for a {d}-D grid")
-        ends = np.asarray(warp(ends)[0], np.float64)
-    cells = np.ceil((ends[1] - ends[0]) / spacing - 1e-9).astype(int)
-    lo = (ends[0] - spacing).astype(np.float32)
-    return lo, tuple(int(c) + 3 for c in cells)
+    lo, _, shape, _ = grid_on_axes([(-radius, radius)] * d, [spacing] * d, (False,) * d, warp)
+    return lo, shape
 
 
 class BSplineModel(LinearHeads):

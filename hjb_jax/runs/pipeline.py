@@ -96,9 +96,9 @@ def _robot_metrics(prim: Primitive, reference: Reference, eval_radius: float) ->
 def _scaled_metrics(model, grid, Vr, ur, dist, L):
     V, u = model.value_policy(grid)
     out = dict(reference_metrics(V, u @ L.T, Vr, ur @ L.T))
-    inb = (dist > 0) & (dist <= 1.0)
-    out["band_value_rmse"] = jnp.sqrt(jnp.sum(jnp.where(inb, (V - Vr) ** 2, 0.0)) / jnp.maximum(jnp.sum(inb), 1))
-    out["band_points"] = jnp.sum(inb)
+    near = near_metrics(V, Vr, ur, dist)
+    # the level-set gap reads |grad V_ref| as |u_ref|, true for the point mass's standard cost only
+    out.update(band_value_rmse=near["band_value_rmse"], band_points=near["band_points"])
     out["value_min"] = jnp.min(V)
     out["value_max_deficit"] = jnp.max(Vr - V) / jnp.max(Vr)
     return out
