@@ -38,6 +38,7 @@ def main() -> None:
     p.add_argument("--model", default="bspline")
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--extra", default="", help="more overrides, space separated (model.knot_spacing=0.25 ...)")
     p.add_argument("--out", default=str(Path(__file__).parent / "out" / "sweep_bspline"))
     a = p.parse_args()
     cases = ["rectangle"] if a.quick else [c.strip() for c in a.cases.split(",")]
@@ -46,7 +47,7 @@ def main() -> None:
     for case in cases:
         rows = []
         for s in seeds:
-            cfg, d = train_config([f"model={a.model}", f"seed={s}", "progress=false", "figures=false"]
+            cfg, d = train_config([f"model={a.model}", f"seed={s}", "progress=false", "figures=false"] + a.extra.split()
                                   + CASES[case])
             with tempfile.TemporaryDirectory() as tmp:
                 m = run(cfg, tmp, resolved=d)

@@ -160,7 +160,8 @@ def build_model(cfg: TrainConfig, key=None) -> ValueModel:
         d = int(robot.state_dim)
         warp = None
         if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
-            pts = np.asarray(build_shape(cfg.element).boundary_points(512))
+            # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
+            pts = build_shape(cfg.element).outline()
             lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
             if d > 2:  # past the position the warp is the identity (its interval lies far outside)
                 lo = np.r_[lo, np.full(d - 2, 1e4)]

@@ -109,9 +109,12 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
     s = jnp.maximum(b - A.matvec(z), 1.0)
     y = jnp.ones(M, dt)
 
-    def newton(z, s, y, rc):
-        rd = P @ z + c + A.rmatvec(y)
-        rp = A.matvec(z) + s - b
+    # The loop carries ``A z`` and ``A^T y`` (updated by the step's own ``A dz`` and one product
+    # ``A^T (y_new - y)``): three row passes ``A^T`` and two ``A`` per iteration instead of four each
+    # (each pass costs O(M k); they were half of an iteration at 400,000 rows).
+    def newton(z, s, y, Az, Aty):
+        rd = P @ z + c + Aty
+        rp = Az + s - b
         w = y / s
         H = P + A.normal(w)  # P must share the rows' storage (dense, or blocks of their band)
         H = add_identity(H, reg * trace(H) / n)
@@ -120,34 +123,35 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
         def solve(rc):
             rhs = -rd - A.rmatvec(w * rp - rc / s)
             dz = solve_H(rhs)
-            ds = -rp - A.matvec(dz)
+            Adz = A.matvec(dz)
+            ds = -rp - Adz
             dy = -(rc + y * ds) / s
-            return dz, ds, dy
+            return dz, ds, dy, Adz
 
         return solve
 
-    def body(_, carry):
-        z, s, y = carry
+    def body(carry):
+        z, s, y, Az, Aty = carry
         mu = jnp.dot(s, y) / M
-        solve = newton(z, s, y, None)
-        dz_a, ds_a, dy_a = solve(s * y)
+        solve = newton(z, s, y, Az, Aty)
+        _, ds_a, dy_a, _ = solve(s * y)
         a_aff = jnp.minimum(_max_step(s, ds_a), _max_step(y, dy_a))
         mu_aff = jnp.dot(s + a_aff * ds_a, y + a_aff * dy_a) / M
         sigma = (mu_aff / jnp.maximum(mu, 1e-30)) ** 3
-        dz, ds, dy = solve(s * y + ds_a * dy_a - sigma * mu)
+        dz, ds, dy, Adz = solve(s * y + ds_a * dy_a - sigma * mu)
         a = 0.99 * jnp.minimum(_max_step(s, ds), _max_step(y, dy))
-        new = (z + a * dz, jnp.maximum(s + a * ds, 1e-30), jnp.maximum(y + a * dy, 1e-30))
+        y_new = jnp.maximum(y + a * dy, 1e-30)
+        new = (z + a * dz, jnp.maximum(s + a * ds, 1e-30), y_new, Az + a * Adz, Aty + A.rmatvec(y_new - y))
         # A failed factorisation (round-off at the end of the path) keeps the last iterate.
         bad = ~(jnp.all(jnp.isfinite(new[0])) & jnp.all(jnp.isfinite(new[2])))
-        return jax.tree.map(lambda o, n_: jnp.where(bad, o, n_), (z, s, y), new)
+        return jax.tree.map(lambda o, n_: jnp.where(bad, o, n_), carry, new)
 
-    def dual_residual(z, y):
-        aty = A.rmatvec(y)
+    def dual_residual(z, aty):
         return jnp.max(jnp.abs(P @ z + c + aty)) / (1.0 + jnp.max(jnp.abs(c)) + jnp.max(jnp.abs(aty)))
 
-    def small(z, s, y):
-        pres = jnp.max(jnp.abs(A.matvec(z) + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
-        dres = dual_residual(z, y)
+    def small(z, s, y, Az, Aty):
+        pres = jnp.max(jnp.abs(Az + s - b), initial=0.0) / (1 + jnp.max(jnp.abs(b), initial=0.0))
+        dres = dual_residual(z, Aty)
         # Stop once primal feasible with the gap closed. The dual residual need only be within
         # the ``converged`` bound (1e2 tol): on hard data it stalls near 3e-5 while the gap
         # keeps shrinking, and the 28 further iterations that a 1e-5 target cost on one seed
@@ -155,16 +159,16 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
         return (pres < tol) & (dres < 1e2 * tol) & (jnp.dot(s, y) / max(M, 1) < 0.1 * tol)
 
     def cond(carry):
-        k, z, s, y = carry
-        return (k < iters) & ~small(z, s, y)
+        k, *rest = carry
+        return (k < iters) & ~small(*rest)
 
     def step(carry):
-        k, z, s, y = carry
-        return (k + 1,) + body(k, (z, s, y))
+        k, *rest = carry
+        return (k + 1,) + body(tuple(rest))
 
-    n_it, z, s, y = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y))
-    pres = jnp.max(jnp.maximum(A.matvec(z) - b, 0.0), initial=0.0)
-    dres = dual_residual(z, y)
+    n_it, z, s, y, _, _ = jax.lax.while_loop(cond, step, (jnp.asarray(0), z, s, y, A.matvec(z), A.rmatvec(y)))
+    pres = jnp.max(jnp.maximum(A.matvec(z) - b, 0.0), initial=0.0)  # afresh, not the carried products
+    dres = dual_residual(z, A.rmatvec(y))
     gap = jnp.dot(s, y) / max(M, 1)
     ok = ((pres <= tol * (1 + jnp.max(jnp.abs(b), initial=0.0)))
           & (dres <= 1e2 * tol) & (gap <= tol))

@@ -98,13 +98,19 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
         mw = jnp.mean(jnp.abs(w))
         P = model.qp_penalty(reg * mw, mw)
     A, b = _unit_rows(A, b)
+    # First working set (working_set > 0): every contact row (they anchor V <= 0), then the other
+    # rows in a low-discrepancy order (an even spread over the batch), padding rows last.
+    spread = jnp.mod(jnp.arange(b.shape[0], dtype=b.dtype) * 0.6180339887498949, 1.0)
+    kind = jnp.concatenate([jnp.zeros(b1.shape[0]), jnp.where(term, 2.0, -2.0), jnp.zeros(n_pos)])
+    priority = kind.astype(b.dtype) + spread
+    if A.band is not None:
+        # Rows on a grid stencil, sorted by their cell: the QP is the same (its rows are a set), and
+        # each Newton matrix's per-cell sums then hit one cell after another instead of jumping
+        # around the (n, k^2) accumulator (measured 116 -> 78 ms at 400,000 rows, n = 6,536).
+        order = jnp.argsort(A.idx[:, 0])
+        A, b, priority = A.take(order), b[order], priority[order]
     if 0 < working_set < b.shape[0]:
-        # First working set: every contact row (they anchor V <= 0), then the other rows in a
-        # low-discrepancy order (an even spread over the batch), padding rows last.
-        spread = jnp.mod(jnp.arange(b.shape[0], dtype=b.dtype) * 0.6180339887498949, 1.0)
-        kind = jnp.concatenate([jnp.zeros(b1.shape[0]), jnp.where(term, 2.0, -2.0), jnp.zeros(n_pos)])
-        res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters,
-                                   priority=kind.astype(b.dtype) + spread)
+        res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters, priority=priority)
     else:
         res = solve_qp(P, -w, A, b, iters=iters)
     z = T @ res.z if whiten else res.z

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +30,24 @@ def _grid(radius, n):
     g = np.linspace(-radius, radius, n, dtype=np.float32)
     X, Y = np.meshgrid(g, g, indexing="xy")
     return X, Y, np.stack([X.ravel(), Y.ravel()], -1)
+
+
+# The figures' model and shape evaluations, one compiled program each: run eagerly, each of the
+# basis' small operations compiled and dispatched on its own (measured 6 s for the three figures of
+# a B-spline primitive).
+@eqx.filter_jit
+def _value_sdf(prim, S, P):
+    return prim.value(S), prim.shape.sdf(P)
+
+
+@eqx.filter_jit
+def _sdf(prim, P):
+    return prim.shape.sdf(P)
+
+
+@eqx.filter_jit
+def _policy(prim, S):
+    return prim.policy(S)
 
 
 def _states(prim, P, extra):
@@ -56,9 +75,9 @@ def slices(prim) -> list[tuple[np.ndarray, str]]:
 
 def value_contours(ax, prim, radius=5.0, n=121, title=None, levels=20, extra=()):
     X, Y, P = _grid(radius, n)
-    V = np.asarray(prim.value(_states(prim, P, extra))).reshape(X.shape)
-    mask = (np.linalg.norm(P, axis=1) > radius).reshape(X.shape) | np.asarray(
-        prim.shape.sdf(jnp.asarray(P)) <= 0).reshape(X.shape)
+    V, d = _value_sdf(prim, _states(prim, P, extra), jnp.asarray(P))
+    V = np.asarray(V).reshape(X.shape)
+    mask = (np.linalg.norm(P, axis=1) > radius).reshape(X.shape) | np.asarray(d <= 0).reshape(X.shape)
     V = np.ma.array(V, mask=mask)
     cs = ax.contourf(X, Y, V, levels=levels, cmap="viridis")
     ax.contour(X, Y, V, levels=levels, colors="k", linewidths=0.3)
@@ -72,10 +91,10 @@ def policy_field(ax, prim, radius=5.0, n=21, title=None, extra=()):
     """The u* field; for the unicycle the position rate ``v (cos th, sin th)`` it drives (its input is
     ``(v, omega)``), for the double integrator the acceleration."""
     X, Y, P = _grid(radius, n)
-    keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(prim.shape.sdf(jnp.asarray(P)) > 0)
+    keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(_sdf(prim, jnp.asarray(P)) > 0)
     P = P[keep]
     S = _states(prim, P, extra)
-    U = np.asarray(prim.policy(S))
+    U = np.asarray(_policy(prim, S))
     if any(prim.robot.periodic):
         import jax
 

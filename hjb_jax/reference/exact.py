@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -351,6 +352,11 @@ def reference(
     )
 
 
+@eqx.filter_jit
+def _sdf(shape, pts):
+    return shape.sdf(pts)  # one compiled program, not the shape's small operations one by one
+
+
 def evaluation_grid(
     shape: Shape, radius: float = 5.0, spacing: float = 0.1, margin: float = 0.05
 ) -> Float[Array, "N 2"]:
@@ -361,7 +367,7 @@ def evaluation_grid(
     g = spacing * np.arange(-m, m + 1)
     pts = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
     pts = pts[np.linalg.norm(pts, axis=1) <= radius + 1e-9]
-    keep = np.asarray(shape.sdf(jnp.asarray(pts, dtype=jnp.result_type(float)))) > margin
+    keep = np.asarray(_sdf(shape, jnp.asarray(pts, dtype=jnp.result_type(float)))) > margin
     return jnp.asarray(pts[keep], dtype=jnp.result_type(float))
 
 

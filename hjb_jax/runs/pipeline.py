@@ -45,7 +45,7 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         out.update(_robot_metrics(prim, reference, eval_radius))
     elif reference is not None:
         grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
-        m = _grid_metrics(prim.model, grid, Vr, ur, prim.shape.distance(grid))
+        m = _grid_metrics(prim.model, prim.shape, grid, Vr, ur)
         out.update({k: float(v) for k, v in m.items()})
         out["reference"] = reference.name
         out["eval_points"] = int(grid.shape[0])
@@ -58,8 +58,9 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
 
 # One compiled program each (run eagerly, the evaluation compiled ~150 small programs: 9 s of a 37 s run).
 @eqx.filter_jit
-def _grid_metrics(model, grid, Vr, ur, dist):
+def _grid_metrics(model, shape, grid, Vr, ur):
     V, u = model.value_policy(grid)
+    dist = shape.distance(grid)
     out = dict(reference_metrics(V, u, Vr, ur))
     out.update(near_metrics(V, Vr, ur, dist))
     out["value_min"] = jnp.min(V)
@@ -254,6 +255,16 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
         warnings.warn(f"{int(metrics['thin_basis'])} of {int(metrics['touched_basis'])} basis functions are touched "
                       "by fewer than 10 visited states: the maximal subsolution lifts V there (more transitions, "
                       "or a coarser model.knot_spacing)", stacklevel=3)
+    sub = getattr(cfg.trainer, "subsolution", None)
+    if "contacts" in hist and sub is not None and cfg.trainer.rule in ("maximal_subsolution", "distill"):
+        n_contacts = int(np.max(np.asarray(hist["contacts"])))
+        metrics["contacts"] = n_contacts
+        if n_contacts > sub.max_contacts:
+            import warnings
+
+            warnings.warn(f"{n_contacts} contact transitions in an epoch, but trainer.subsolution.max_contacts is "
+                          f"{sub.max_contacts}: the QP kept only the first {sub.max_contacts} contact rows (raise "
+                          "trainer.subsolution.max_contacts)", stacklevel=3)
     if metrics.get("qp_converged", 1.0) < 1.0:
         import warnings
 

@@ -25,4 +25,5 @@ trainer:
   n_envs: 4000
   subsolution:
     actor: linear
+    actor_cg_iters: 0   # the direct solve (block tridiagonal), as measured
     midpoint: true
