@@ -194,8 +194,11 @@ def build_rule(cfg: TrainConfig) -> UpdateRule:
     """
     t = cfg.trainer
     m = cfg.model
-    key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs, cfg.seed,
-           (m.spacing, m.lengthscale, m.jitter, m.base_margin, cfg.env.domain_radius) if t.rule == "distill" else None)
+    # Only the distillation rule holds the seed (its MLP fit's batches): the others are the same rule
+    # for every seed, so a seed sweep in one process compiles its training program once.
+    key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs,
+           (cfg.seed, m.spacing, m.lengthscale, m.jitter, m.base_margin, cfg.env.domain_radius)
+           if t.rule == "distill" else None)
     if key not in _RULES:
         if len(_RULES) >= 16:
             _RULES.pop(next(iter(_RULES)))

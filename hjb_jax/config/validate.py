@@ -119,6 +119,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     check_int_at_least("trainer.subsolution.working_set", s.working_set, 0)
     check_int_at_least("trainer.subsolution.actor_iters", s.actor_iters, 0)
     check_nonneg("trainer.subsolution.ridge", s.ridge)
+    check_positive("trainer.subsolution.qp_dual_start", s.qp_dual_start)
     for k in ("fit_steps", "fit_batch"):
         check_int_at_least(f"trainer.distill.{k}", getattr(d, k), 1)
     check_positive("trainer.distill.lr", d.lr)

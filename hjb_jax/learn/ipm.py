@@ -79,7 +79,7 @@ def _max_step(v, dv):
 
 def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
              b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
-             reg: float = 1e-9) -> IPMResult:
+             reg: float = 1e-9, dual_start: float = 1.0) -> IPMResult:
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
@@ -98,6 +98,10 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
             Keep it tiny in float64: 1e-5 stalled the dual residual at 1e-3 on the
             moving car (V rel. RMSE 0.097 instead of 0.05); 1e-9 converges in ~20
             iterations.
+        dual_start: every multiplier's starting value (the slacks start at ``max(b, 1)``). The
+            maximal-subsolution QP's multipliers are small (they sum the rows to the mean feature
+            vector): on the B-spline critic 1e-3 took 15 iterations where 1.0 took 20 to 22, to the
+            same V (rectangle and car, 400,000 rows); the dense GP's took 19 either way.
     """
     A = as_rows(A)
     if isinstance(P, BlockTridiag) != (A.band is not None):
@@ -107,7 +111,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
     dt = c.dtype
     z = jnp.zeros(n, dt)
     s = jnp.maximum(b - A.matvec(z), 1.0)
-    y = jnp.ones(M, dt)
+    y = jnp.full(M, dual_start, dt)
 
     # The loop carries ``A z`` and ``A^T y`` (updated by the step's own ``A dz`` and one product
     # ``A^T (y_new - y)``): three row passes ``A^T`` and two ``A`` per iteration instead of four each
@@ -178,7 +182,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
 
 def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], size: int, rounds: int = 8,
                          iters: int = 40, tol: float = 1e-5, reg: float = 1e-9,
-                         priority: Float[Array, " M"] | None = None) -> IPMResult:
+                         priority: Float[Array, " M"] | None = None, dual_start: float = 1.0) -> IPMResult:
     """The QP of :func:`solve_qp` by constraint generation on a working set of ``size`` rows.
 
     Few of the rows bind at the solution (the maximal-subsolution QP of a 400,000-transition
@@ -192,7 +196,7 @@ def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], siz
     multipliers of the other rows are zero), so the answer is the full solve's, to tolerance.
 
     Args:
-        P, c, A, b, iters, tol, reg: as :func:`solve_qp` (``iters`` per round).
+        P, c, A, b, iters, tol, reg, dual_start: as :func:`solve_qp` (``iters`` per round).
         size: working-set rows (static). ``size >= M`` solves the whole QP at once.
         rounds: most rounds (static).
         priority: (M,) score of the rows for the first working set (highest first); default
@@ -213,7 +217,7 @@ def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], siz
     bound = tol
 
     def solve(idx):
-        return solve_qp(P, c, A.take(idx), b[idx], iters=iters, tol=tol, reg=reg)
+        return solve_qp(P, c, A.take(idx), b[idx], iters=iters, tol=tol, reg=reg, dual_start=dual_start)
 
     def cond(carry):
         r, _, _, v, _ = carry

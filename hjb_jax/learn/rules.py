@@ -68,6 +68,8 @@ class SubsolutionSettings:
             steps instead (matrix-free, for 3-D and 4-D grids).
         midpoint: read every row at the middle of its step (``subsolution.midpoints``): second
             order in ``dt`` for a robot whose velocity turns within a step (the unicycle).
+        qp_dual_start: the interior-point method's starting multipliers (``ipm.solve_qp``;
+            > 0). 1e-3 saves a quarter of the B-spline critic's iterations.
     """
 
     ridge: float = 1e-3
@@ -80,6 +82,7 @@ class SubsolutionSettings:
     actor: str = "lm"
     actor_cg_iters: int = 0
     midpoint: bool = False
+    qp_dual_start: float = 1.0
 
 
 @dataclass

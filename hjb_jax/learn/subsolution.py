@@ -32,7 +32,7 @@ def _unit_rows(A, b):
 
 
 def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity: int, max_contacts: int,
-              working_set: int = 0, rounds: int = 8):
+              working_set: int = 0, rounds: int = 8, dual_start: float = 1.0):
     """The maximal-subsolution QP for ``mu_V`` (see module docstring).
 
     Rows (all ``<=``), one set per transition i:
@@ -46,6 +46,7 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
     (:func:`hjb_jax.learn.ipm.solve_qp_working_set`, at most ``rounds`` rounds): the first
     working set holds every contact row and an even spread of the others. Same solution to
     the interior-point tolerance; each iteration then costs ``working_set`` rows, not all.
+    ``dual_start``: the interior-point method's starting multipliers (``ipm.solve_qp``).
 
     The QP is assembled and solved in float64 inside a scoped ``jax.enable_x64``
     (the rest of the program stays float32): in float32 the interior-point
@@ -62,11 +63,11 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
         model64, tr64 = jax.tree.map(f64, (model, tr))
         task64 = jax.tree.map(f64, task)
         z, res, counts = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
-                                      model.qp_whiten, working_set, rounds)
+                                      model.qp_whiten, working_set, rounds, dual_start)
     return z.astype(out_dtype), res, counts
 
 
-def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten, working_set, rounds):
+def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten, working_set, rounds, dual_start):
     J = model.critic_rows(tr.x)
     D = model.critic_directional_rows(tr.x, tr.xdot)
     A1 = combine(D, J, -1.0, task.discount)
@@ -110,9 +111,10 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
         order = jnp.argsort(A.idx[:, 0])
         A, b, priority = A.take(order), b[order], priority[order]
     if 0 < working_set < b.shape[0]:
-        res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters, priority=priority)
+        res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters, priority=priority,
+                                   dual_start=dual_start)
     else:
-        res = solve_qp(P, -w, A, b, iters=iters)
+        res = solve_qp(P, -w, A, b, iters=iters, dual_start=dual_start)
     z = T @ res.z if whiten else res.z
     return z, res, J.column_counts()
 
@@ -237,7 +239,7 @@ def subsolution_fit(model: LinearHeads, tr, task, s):
         tr = midpoints(tr)
     # counts: visited states per basis function, from the QP's own feature rows
     mu_v, res, counts = critic_qp(model, tr, task, s.ridge, s.qp_iters, s.n_positivity, s.max_contacts,
-                                  s.working_set, s.working_rounds)
+                                  s.working_set, s.working_rounds, s.qp_dual_start)
     model = model.with_heads(critic_head=mu_v)
     mu_u, r_rms = _actor(model, tr, task, s)
     model = model.with_heads(actor_head=mu_u)

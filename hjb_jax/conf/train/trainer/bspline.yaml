@@ -16,3 +16,4 @@ subsolution:
   n_positivity: 4000
   actor: linear
   actor_cg_iters: 50
+  qp_dual_start: 1.0e-3   # 15 interior-point iterations instead of 20-22, same V (rectangle, car)
