@@ -220,7 +220,9 @@ def bench(learner: str, repeats: int, cap: float) -> dict:
         out.update(_summary(runs, "hit", ""))
     runs = out.pop("_runs")
     out["runs"] = len(runs)
-    out["compile_seconds"] = float(np.median([r["compile_seconds"] for r in runs]))
+    # the first run's compile: the repeats reuse its program (one rule per setting, whatever the seed)
+    out["compile_seconds"] = float(np.nanmax([r["compile_seconds"] for r in runs])) if any(
+        np.isfinite(r["compile_seconds"]) for r in runs) else float("nan")
     return out
 
 
