@@ -214,6 +214,21 @@ def test_thin_data_is_warned_and_recorded(tmp_path):
     assert m["thin_basis"] > 0.05 * m["touched_basis"] > 0
 
 
+def test_more_contacts_than_the_qp_keeps_warn_with_the_count(tmp_path):
+    """An epoch with more contact transitions than ``trainer.subsolution.max_contacts``: the QP keeps
+    the first ones only, the run says so with both numbers, and metrics.json records the count."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "model.refine=1", "trainer.n_envs=40",
+                           "trainer.n_steps=20", "trainer.subsolution.qp_iters=5", "trainer.subsolution.max_contacts=1",
+                           "trainer.subsolution.n_positivity=50", "env.near_fraction=1.0", "progress=false",
+                           "figures=false", "reference=none"])
+    with pytest.warns(UserWarning, match=r"contact transitions in an epoch, but trainer.subsolution.max_contacts is 1"):
+        m = run(cfg, tmp_path, resolved=d)
+    assert m["contacts"] > 1
+
+
 def _psi_quadrature(warp, x: np.ndarray) -> np.ndarray:
     """psi(x) = -R0 + integral of psi' from a far-left point, by the trapezoid rule (float64):
     independent of the closed-form softplus integral."""

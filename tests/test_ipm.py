@@ -47,6 +47,24 @@ def test_ipm_matches_piqp_and_reports_convergence():
         assert int(r.iterations) < 50
 
 
+def test_the_starting_multipliers_change_the_path_not_the_optimum():
+    """``dual_start`` (the B-spline default's 1e-3, and 1e-2) reaches piqp's optimum as the
+    default 1.0 does: the start moves the central path's first iterates only."""
+    for seed in range(3):
+        P, c, A, b = _problem(seed)
+        ref = _piqp(P, c, A, b)
+        f = lambda v: 0.5 * v @ P @ v + c @ v  # noqa: E731
+        for y0 in (1e-3, 1e-2):
+            with jax.enable_x64(True):
+                r = jax.jit(solve_qp, static_argnames="dual_start")(
+                    jnp.asarray(P), jnp.asarray(c), jnp.asarray(A), jnp.asarray(b), dual_start=y0)
+            assert bool(r.converged), (seed, y0)
+            z = np.asarray(r.z)
+            assert f(z) <= f(ref) + 1e-5 * (1 + abs(f(ref))), (seed, y0, f(z), f(ref))
+            np.testing.assert_allclose(z, ref, atol=5e-3 * max(1.0, np.abs(ref).max()))
+            assert float(np.max(A @ z - b)) <= 1e-7
+
+
 def test_ipm_flags_a_budget_that_is_too_small():
     P, c, A, b = _problem(0)
     with jax.enable_x64(True):
