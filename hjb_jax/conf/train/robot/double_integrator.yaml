@@ -23,6 +23,5 @@ model:
 trainer:
   n_envs: 4000
   subsolution:
-    qp_dual_start: 1.0   # as measured (the point mass's B-spline default is 1e-3: not measured here yet)
     actor: linear
     actor_cg_iters: 200
