@@ -3,7 +3,7 @@
 
 from hjb_jax.element.shape_io import shape_from_dict, shape_to_dict
 from hjb_jax.element.shape_make import make_shape, random_polygon
-from hjb_jax.element.shapes import AbstractShape, Circle, Polygon, Rectangle, Shape
+from hjb_jax.element.shapes import AbstractShape, Circle, Polygon, Rectangle, Shape, sdf_of
 
 __all__ = ["AbstractShape", "Circle", "Polygon", "Rectangle", "Shape", "make_shape", "random_polygon",
-           "shape_from_dict", "shape_to_dict"]
+           "sdf_of", "shape_from_dict", "shape_to_dict"]

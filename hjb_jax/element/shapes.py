@@ -290,3 +290,10 @@ class Polygon(AbstractShape):
 
 Shape = Circle | Rectangle | Polygon
 """Any element shape."""
+
+
+@eqx.filter_jit
+def sdf_of(shape: Shape, pts: Float[ArrayLike, "N 2"]) -> Float[Array, " N"]:
+    """``shape.sdf(pts)`` as one compiled program, for callers outside a jit (evaluation grids,
+    figures): run eagerly, the shape's small operations compile and dispatch one by one."""
+    return shape.sdf(pts)

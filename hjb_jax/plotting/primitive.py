@@ -8,8 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from hjb_jax.element.geometry import sdf_of
 
 
 def _plt():
@@ -32,7 +35,7 @@ def _grid(radius, n):
     return X, Y, np.stack([X.ravel(), Y.ravel()], -1)
 
 
-# The figures' model and shape evaluations, one compiled program each: run eagerly, each of the
+# The figures' model evaluations, one compiled program each: run eagerly, each of the
 # basis' small operations compiled and dispatched on its own (measured 6 s for the three figures of
 # a B-spline primitive).
 @eqx.filter_jit
@@ -41,13 +44,12 @@ def _value_sdf(prim, S, P):
 
 
 @eqx.filter_jit
-def _sdf(prim, P):
-    return prim.shape.sdf(P)
-
-
-@eqx.filter_jit
-def _policy(prim, S):
-    return prim.policy(S)
+def _drive(prim, S):
+    """``u*`` at ``S``; for a robot with a heading, the position rate ``g(x) u*`` it drives."""
+    U = prim.policy(S)
+    if any(prim.robot.periodic):
+        U = jax.vmap(lambda x, u: (prim.robot.g(x) @ u)[:2])(S, U)
+    return U
 
 
 def _states(prim, P, extra):
@@ -91,14 +93,9 @@ def policy_field(ax, prim, radius=5.0, n=21, title=None, extra=()):
     """The u* field; for the unicycle the position rate ``v (cos th, sin th)`` it drives (its input is
     ``(v, omega)``), for the double integrator the acceleration."""
     X, Y, P = _grid(radius, n)
-    keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(_sdf(prim, jnp.asarray(P)) > 0)
+    keep = (np.linalg.norm(P, axis=1) <= radius) & np.asarray(sdf_of(prim.shape, jnp.asarray(P)) > 0)
     P = P[keep]
-    S = _states(prim, P, extra)
-    U = np.asarray(_policy(prim, S))
-    if any(prim.robot.periodic):
-        import jax
-
-        U = np.asarray(jax.vmap(lambda x, u: (prim.robot.g(x) @ u)[:2])(S, jnp.asarray(U)))
+    U = np.asarray(_drive(prim, _states(prim, P, extra)))
     sp = np.linalg.norm(U, axis=1)
     q = ax.quiver(P[:, 0], P[:, 1], U[:, 0], U[:, 1], sp, cmap="plasma", angles="xy")
     _draw_element(ax, prim.shape)

@@ -25,13 +25,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from hjb_jax.element.geometry import Circle, Polygon, Rectangle, Shape
+from hjb_jax.element.geometry import Circle, Polygon, Rectangle, Shape, sdf_of
 from hjb_jax.element.shapes import _float as _f
 from hjb_jax.element.shapes import _safe_norm as _norm
 from hjb_jax.reference.grid import GridSolution, grid_solve
@@ -352,11 +351,6 @@ def reference(
     )
 
 
-@eqx.filter_jit
-def _sdf(shape, pts):
-    return shape.sdf(pts)  # one compiled program, not the shape's small operations one by one
-
-
 def evaluation_grid(
     shape: Shape, radius: float = 5.0, spacing: float = 0.1, margin: float = 0.05
 ) -> Float[Array, "N 2"]:
@@ -367,7 +361,7 @@ def evaluation_grid(
     g = spacing * np.arange(-m, m + 1)
     pts = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
     pts = pts[np.linalg.norm(pts, axis=1) <= radius + 1e-9]
-    keep = np.asarray(_sdf(shape, jnp.asarray(pts, dtype=jnp.result_type(float)))) > margin
+    keep = np.asarray(sdf_of(shape, jnp.asarray(pts, dtype=jnp.result_type(float)))) > margin
     return jnp.asarray(pts[keep], dtype=jnp.result_type(float))
 
 

@@ -255,8 +255,8 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
         warnings.warn(f"{int(metrics['thin_basis'])} of {int(metrics['touched_basis'])} basis functions are touched "
                       "by fewer than 10 visited states: the maximal subsolution lifts V there (more transitions, "
                       "or a coarser model.knot_spacing)", stacklevel=3)
-    sub = getattr(cfg.trainer, "subsolution", None)
-    if "contacts" in hist and sub is not None and cfg.trainer.rule in ("maximal_subsolution", "distill"):
+    sub = cfg.trainer.subsolution
+    if "contacts" in hist and cfg.trainer.rule in ("maximal_subsolution", "distill"):  # the rules with contact rows
         n_contacts = int(np.max(np.asarray(hist["contacts"])))
         metrics["contacts"] = n_contacts
         if n_contacts > sub.max_contacts:
