@@ -29,14 +29,13 @@ import numpy as np
 
 def configs(model: str, B: int, vary: str, budget: float):
     from hjb_jax import config as C
-    from hjb_jax.cli.train import train_config
 
     out = []
     for b in range(B):
         cfg = C.TrainConfig()
         if model == "mlp":
-            cfg.model.type = "mlp"
-            cfg.trainer = train_config(["model=mlp"])[0].trainer
+            # the dense-GP teacher at the GP's budget (DistillSettings' default), as in the README's row
+            cfg.model.type, cfg.trainer.rule, cfg.trainer.name = "mlp", "distill", "mlp"
         if vary == "width":
             cfg.element.width = float(np.linspace(2.0, 5.5, B)[b])
             cfg.discount = 0.1

@@ -47,7 +47,7 @@ def _cfg(learner: str, seed: int):
     from hjb_jax import config as C
     from hjb_jax.cli.train import train_config
 
-    over = {"gp": [], "bspline": ["model=bspline"], "paper": ["trainer=paper"], "mlp": ["model=mlp"],
+    over = {"gp": ["model=gp"], "bspline": ["model=bspline"], "paper": ["trainer=paper"], "mlp": ["model=mlp"],
             "ppo": ["trainer=ppo"], "sb3": ["trainer=sb3_ppo"]}[learner]
     cfg, _ = train_config(over + [f"seed={seed}", "discount=0.1", "progress=false", "figures=false"])
     if learner == "ppo":

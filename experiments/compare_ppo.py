@@ -49,8 +49,12 @@ CASES = {
     "moving": ["element=car", "discount=0"],
 }
 METHODS = {
-    "hjb-gp": [],
-    "hjb-mlp": ["model=mlp"],
+    "hjb-gp": ["model=gp"],
+    # the dense-GP teacher at the GP's budget, as the README's table measured it (trainer/mlp.yaml's
+    # default teacher is the B-spline critic now)
+    "hjb-mlp": ["model=mlp", "trainer.distill.teacher=gp", "trainer.n_envs=800", "env.explore=disc",
+                "trainer.subsolution.actor=lm", "trainer.subsolution.qp_dual_start=1.0",
+                "trainer.subsolution.max_contacts=2000", "trainer.subsolution.n_positivity=2000"],
     "ppo": ["trainer=ppo", "trainer.ppo.num_evals=20"],
     # actions bounded by 3 (env.explore_u_max) instead of u_max = 1: |u*| reaches 2.08 behind the car
     "ppo-u3": ["trainer=ppo", "trainer.ppo.num_evals=20", "trainer.ppo.action_bound=3.0"],

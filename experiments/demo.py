@@ -1,11 +1,11 @@
 """``make demo``: train a goal and a car primitive, then cross a street with them.
 
 1. Trains (in-process, ``hjb_jax.runs.pipeline.run``) a 2x2 static goal primitive and a
-   4x2 car primitive driving +x at 0.8, both with the default GP trainer at
+   4x2 car primitive driving +x at 0.8 (``element=goal`` and ``element=car``), both with
+   hjb-train's defaults (the sparse B-spline critic, trainer/bspline.yaml) at
    ``discount = 0``, into ``demo_out/goal`` and ``demo_out/car`` (skipped when a
-   primitive is already there; ``--retrain`` forces it). By default it trains on
-   20,000 transitions per primitive (half the default trainer's, as in the tests'
-   ``small_cfg``); ``--full`` uses the default trainer unchanged.
+   primitive is already there; ``--retrain`` forces it). ``--model gp`` trains the
+   dense GP instead (its default trainer, 40,000 transitions).
 2. Runs ``hjb-compose`` on the two-way street crossing with the learned composer
    (the one car primitive reused for all 8 cars, rotated by pi in the -x lane)
    and with the model-based oracle, on the same ``--episodes`` seeds, into
@@ -26,22 +26,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def train(name: str, element: str, out: Path, small: bool) -> dict:
-    from hjb_jax import config as C
+def train(name: str, element: str, out: Path, model: str) -> dict:
+    from hjb_jax.cli.train import train_config
     from hjb_jax.runs.pipeline import run
 
-    cfg = C.TrainConfig()
-    cfg.element = C.ElementConfig(**{
-        "goal": {"kind": "rectangle", "width": 2.0, "height": 2.0, "velocity": [0.0, 0.0],
-                 "role": "goal"},
-        "car": {"kind": "rectangle", "width": 4.0, "height": 2.0, "velocity": [0.8, 0.0],
-                "role": "obstacle"},
-    }[element])
-    cfg.discount = 0.0
-    cfg.progress = False
-    cfg.out_dir = str(out)
-    if small:
-        cfg.trainer.n_envs = 400
+    cfg, _ = train_config([f"element={element}", f"model={model}", "discount=0", "progress=false",
+                           f"out_dir={out}"])
     t0 = time.perf_counter()
     m = run(cfg, out)
     print(f"[demo] trained {name} in {time.perf_counter() - t0:.0f} s: value_rel_rmse "
@@ -72,7 +62,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--retrain", action="store_true")
-    ap.add_argument("--full", action="store_true", help="default trainer (40,000 transitions)")
+    ap.add_argument("--model", default="bspline", choices=("bspline", "gp"),
+                    help="the critic: bspline (hjb-train's default) or gp (the dense GP)")
     ap.add_argument("overrides", nargs="*", help="extra hjb-compose overrides (e.g. p=0.5)")
     a = ap.parse_args(argv)
     out = Path(a.out).absolute()
@@ -82,7 +73,7 @@ def main(argv=None) -> int:
     for name in ("goal", "car"):
         d = out / name
         if a.retrain or not (d / "primitive.json").is_file():
-            train(name, name, d, small=not a.full)
+            train(name, name, d, a.model)
         else:
             print(f"[demo] reusing {d} (--retrain to train again)", flush=True)
         prims[name] = d

@@ -65,7 +65,7 @@ def _run(cmd: list[str], log: Path) -> float:
 def train(name: str, out: Path, budget: str) -> dict:
     title, over, learner = RUNS[name]
     d = out / "runs" / name
-    extra = (["trainer=ppo"] if learner == "ppo" else []) + BUDGETS[budget][learner]
+    extra = (["trainer=ppo"] if learner == "ppo" else ["model=gp"]) + BUDGETS[budget][learner]
     cmd = [sys.executable, "-m", "hjb_jax.cli.train", *over, *extra, "progress=false", f"out_dir={d}"]
     wall = _run(cmd, out / "logs" / f"{name}.log")
     m = json.loads((d / "metrics.json").read_text())

@@ -23,7 +23,7 @@ def test_submitit_local_sweep_writes_one_primitive_per_job(tmp_path):
 
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "hjb_jax.cli.train", "--multirun", "hydra/launcher=submitit_local",
-           "seed=0,1", "trainer.n_envs=40", "trainer.n_steps=50", "model.spacing=1.0", "figures=false",
+           "seed=0,1", "model=gp", "trainer.n_envs=40", "trainer.n_steps=50", "model.spacing=1.0", "figures=false",
            "progress=false", f"hydra.sweep.dir={sweep}", "hydra.launcher.timeout_min=10"]
     r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]

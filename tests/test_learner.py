@@ -281,6 +281,26 @@ def test_small_mlp_run_gets_the_drift(small_cfg, tmp_path):
     assert ahead < behind
 
 
+def test_small_mlp_run_distills_a_bspline_teacher(small_cfg, tmp_path):
+    """trainer/mlp.yaml's teacher, the sparse B-spline critic (trainer.distill.teacher=bspline), on
+    the static rectangle, CI-sized: 20,000 transitions, a coarse grid (knots every 0.5 m, no
+    refinement), 600 fit steps. The primitive is a plain MLP within a bar of the exact Eq. (8)
+    value: measured V rel. RMSE 0.046, cosine 0.991; bar 0.08 / 0.97 (the shipped budget:
+    0.013 / 0.997, README)."""
+    from hjb_jax.runs.pipeline import run
+
+    cfg = small_cfg(**{"model.type": "mlp", "trainer.rule": "distill", "trainer.name": "mlp",
+                       "trainer.distill.teacher": "bspline", "trainer.distill.fit_steps": 600,
+                       "model.knot_spacing": 0.5, "model.refine": 1.0, "env.explore": "u_star",
+                       "trainer.subsolution.actor": "linear", "trainer.subsolution.qp_dual_start": 1e-3})
+    m = run(cfg, tmp_path)
+    assert m["reference"] == "exact_static"
+    assert m["value_rel_rmse"] <= 0.08, m
+    assert m["policy_cosine"] >= 0.97, m
+    prim = load_primitive(tmp_path)
+    assert type(prim.model).__name__ == "MLPModel"
+
+
 @pytest.mark.parametrize("velocity,q", [((0.0, 0.0), 0.5), ((0.8, 0.0), 0.5), ((0.3, -0.3), 1.0), ((0.0, 0.4), 0.2)])
 def test_u_star_exploration_disc_holds_every_exact_u_star(velocity, q):
     """env.explore=u_star: the inputs lie in the disc around the element's velocity of radius

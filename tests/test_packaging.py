@@ -26,8 +26,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 120  # seconds per command; the whole module takes about 35 s on 2 cores
 
-# a few thousand transitions (40 envs x 50 steps) on a coarse GP grid: seconds, not minutes
-TINY_TRAIN = ["trainer.n_envs=40", "trainer.n_steps=50", "model.spacing=1.0", "figures=false", "progress=false"]
+# the default model (the sparse B-spline critic) on a coarse grid and a few thousand transitions
+# (40 envs x 50 steps): seconds, not minutes
+TINY_TRAIN = ["trainer.n_envs=40", "trainer.n_steps=50", "model.knot_spacing=1.0", "model.refine=1",
+              "figures=false", "progress=false"]
 
 
 def _run(cmd, cwd, env, timeout=TIMEOUT):
@@ -89,7 +91,8 @@ def test_hjb_jax_comes_from_the_wheel(installed):
     assert module.is_relative_to(installed.site), module
     assert not module.is_relative_to(ROOT), module
     # the configs ship inside the package, nested groups included
-    for f in ("config.yaml", "trainer/ppo.yaml", "model/mlp.yaml", "element/car.yaml", "cost/default.yaml"):
+    for f in ("config.yaml", "trainer/ppo.yaml", "model/mlp.yaml", "element/car.yaml", "cost/default.yaml",
+              "hydra/trainer_model/ppo.yaml"):
         assert (train_conf / f).is_file(), f
     assert train_conf.is_relative_to(installed.site)
     assert (compose_conf / "compose.yaml").is_file() and (compose_conf / "scenario/street_crossing.yaml").is_file()

@@ -163,7 +163,7 @@ def test_robot_config_composes_and_bad_robots_are_refused():
     b = C.build(C.validate(cfg))
     assert b.model.d == 3 and b.model.period == (0, 0, 16)  # heading nodes every 2 pi / 16
     np.testing.assert_allclose(np.asarray(b.env.cost.R), np.diag([1.0, 0.1]))
-    assert train_config([])[1]["out_dir"] == "outputs/train/rectangle-gp-s0"  # the point mass's name kept
+    assert train_config([])[1]["out_dir"] == "outputs/train/rectangle-bspline-s0"  # the point mass: no robot tag
     for over, msg in ((["robot.name=tank"], "robot must be one of"),
                       (["robot=unicycle", "robot.r_omega=0"], "robot.r_omega must be > 0"),
                       (["robot=unicycle", "model=gp"], "dense GP, 2-D only"),

@@ -73,6 +73,7 @@ CASES = [  # (overrides, text the one-line message must contain)
     (dict(trainer__subsolution__qp_iters=0), "trainer.subsolution.qp_iters must be an integer >= 1"),
     (dict(trainer__subsolution__qp_dual_start=0.0), "trainer.subsolution.qp_dual_start must be > 0"),
     (dict(trainer__distill__fit_batch=0), "trainer.distill.fit_batch must be an integer >= 1"),
+    (dict(trainer__distill__teacher="svm"), "trainer.distill.teacher must be gp or bspline"),
     (dict(trainer__epochs=0), "trainer.epochs must be an integer >= 1"),
     (dict(model__spacing=0.0), "model.spacing must be > 0"),
     # NaN in a field the kind does not read is still an error ("anywhere in a config")

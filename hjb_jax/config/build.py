@@ -150,32 +150,37 @@ def _gp(cfg: TrainConfig) -> GPModel:
                    jitter=m.jitter)
 
 
+def _bspline(cfg: TrainConfig) -> BSplineModel:
+    """The untrained B-spline of ``cfg.model``'s B-spline fields, on the robot's state axes."""
+    m = cfg.model
+    robot = build_robot(cfg)
+    d = int(robot.state_dim)
+    warp = None
+    if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
+        # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
+        pts = build_shape(cfg.element).outline()
+        lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
+        if d > 2:  # past the position the warp is the identity (its interval lies far outside)
+            lo = np.r_[lo, np.full(d - 2, 1e4)]
+            hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
+        warp = Warp(lo, hi, m.refine_width, m.refine)
+    if d == 2 and m.degree == 3:
+        return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
+    r = float(cfg.env.domain_radius)
+    bounds, spacings = [(-r, r), (-r, r)], [m.knot_spacing] * 2
+    for per in robot.periodic[2:]:
+        bounds.append((-math.pi, math.pi) if per else (-cfg.env.speed_max, cfg.env.speed_max))
+        spacings.append(m.heading_spacing if per else m.speed_spacing)
+    return BSplineModel.on_axes(bounds, spacings, robot.periodic, smoothness=m.smoothness, warp=warp,
+                                degree=m.degree)
+
+
 def build_model(cfg: TrainConfig, key=None) -> ValueModel:
     """The untrained GP, B-spline or MLP of ``cfg.model``."""
     if cfg.model.type == "gp":
         return _gp(cfg)
     if cfg.model.type == "bspline":
-        m = cfg.model
-        robot = build_robot(cfg)
-        d = int(robot.state_dim)
-        warp = None
-        if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
-            # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
-            pts = build_shape(cfg.element).outline()
-            lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
-            if d > 2:  # past the position the warp is the identity (its interval lies far outside)
-                lo = np.r_[lo, np.full(d - 2, 1e4)]
-                hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
-            warp = Warp(lo, hi, m.refine_width, m.refine)
-        if d == 2 and m.degree == 3:
-            return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
-        r = float(cfg.env.domain_radius)
-        bounds, spacings = [(-r, r), (-r, r)], [m.knot_spacing] * 2
-        for per in robot.periodic[2:]:
-            bounds.append((-math.pi, math.pi) if per else (-cfg.env.speed_max, cfg.env.speed_max))
-            spacings.append(m.heading_spacing if per else m.speed_spacing)
-        return BSplineModel.on_axes(bounds, spacings, robot.periodic, smoothness=m.smoothness, warp=warp,
-                                    degree=m.degree)
+        return _bspline(cfg)
     key = jax.random.PRNGKey(cfg.seed + 7919) if key is None else key
     q = float(cfg.cost.q)
     scale = math.sqrt(2 * q) * cfg.env.domain_radius if q > 0 else 1.0
@@ -194,10 +199,11 @@ def build_rule(cfg: TrainConfig) -> UpdateRule:
     """
     t = cfg.trainer
     m = cfg.model
-    # Only the distillation rule holds the seed (its MLP fit's batches): the others are the same rule
-    # for every seed, so a seed sweep in one process compiles its training program once.
+    # Only the distillation rule holds the seed (its MLP fit's batches) and a basis (its teacher): the
+    # others are the same rule for every seed, so a seed sweep in one process compiles its training
+    # program once.
     key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs,
-           (cfg.seed, m.spacing, m.lengthscale, m.jitter, m.base_margin, cfg.env.domain_radius)
+           (cfg.seed, repr(m), repr(cfg.element), repr(cfg.robot), cfg.env.domain_radius, cfg.env.speed_max)
            if t.rule == "distill" else None)
     if key not in _RULES:
         if len(_RULES) >= 16:
@@ -210,8 +216,9 @@ def _new_rule(cfg: TrainConfig) -> UpdateRule:
     t = cfg.trainer
     if t.rule == "maximal_subsolution":
         return maximal_subsolution(t.subsolution)
-    if t.rule == "distill":  # the kernel basis is the GP of ``cfg.model``'s GP fields
-        return subsolution_distill(_gp(cfg), t.subsolution, t.distill, seed=cfg.seed)
+    if t.rule == "distill":  # the teacher basis: cfg.model's GP or B-spline fields
+        basis = _bspline(cfg) if t.distill.teacher == "bspline" else _gp(cfg)
+        return subsolution_distill(basis, t.subsolution, t.distill, seed=cfg.seed)
     if t.rule in ("adam", "sgd"):
         return first_order(t.first_order, t.epochs, optimizer=t.rule)
     raise ConfigError(f"trainer.rule={t.rule} has no update rule here (the PPO baselines train in "

@@ -106,9 +106,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if (t.rule in ("ppo", "sb3_ppo")) != (m.type == "ppo"):
         raise ConfigError(f"model.type = ppo goes with trainer.rule = ppo or sb3_ppo (got model.type "
                           f"{m.type!r}, trainer.rule {t.rule!r}): run hjb-train trainer=ppo "
-                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo"
-                          + ("; a robot other than the point mass picks model=bspline, so add model=ppo"
-                             if t.rule in ("ppo", "sb3_ppo") and cfg.robot.name != "single_integrator" else ""))
+                          "(brax PPO) or trainer=sb3_ppo, which set model.type=ppo")
     if t.rule in ("ppo", "sb3_ppo"):
         validate_ppo(t.ppo, sb3=t.rule == "sb3_ppo")
     for k in ("epochs", "n_envs", "n_steps", "chunk"):
@@ -123,6 +121,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("fit_steps", "fit_batch"):
         check_int_at_least(f"trainer.distill.{k}", getattr(d, k), 1)
     check_positive("trainer.distill.lr", d.lr)
+    if d.teacher not in ("gp", "bspline"):
+        raise ConfigError(f"trainer.distill.teacher must be gp or bspline (got {d.teacher!r})")
     check_nonneg("trainer.distill.w_grad", d.w_grad)
     for k in ("lr", "lr_end"):
         check_positive(f"trainer.first_order.{k}", getattr(f, k))

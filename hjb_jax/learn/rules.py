@@ -94,12 +94,16 @@ class DistillSettings:
         fit_batch: visited states per step.
         lr: Adam's initial learning rate (decays to 3% of it).
         w_grad: weight of the grad V term of the Sobolev fit.
+        teacher: the basis of stage 1: ``gp`` (the dense GP of ``model.spacing``,
+            ``model.lengthscale``, ...) or ``bspline`` (the sparse critic of ``model.knot_spacing``,
+            ``model.refine``, ...; trainer/mlp.yaml's choice, with the B-spline trainer's budget).
     """
 
     fit_steps: int = 2000
     fit_batch: int = 4096
     lr: float = 3e-3
     w_grad: float = 1.0
+    teacher: str = "gp"
 
 
 @dataclass
@@ -183,11 +187,11 @@ def maximal_subsolution(s: SubsolutionSettings) -> UpdateRule:
 
 def subsolution_distill(basis: LinearHeads, s: SubsolutionSettings, d: DistillSettings,
                         seed: int = 0) -> UpdateRule:
-    """MLP default rule: the maximal subsolution in a kernel basis, then projected onto the model.
+    """MLP default rule: the maximal subsolution in a linear basis, then projected onto the model.
 
-    Stage 1 is the GP default rule on the epoch's transitions, with ``basis`` (a GP
-    skeleton: base points, lengthscale) as the basis: the maximal-subsolution QP
-    for V, Levenberg-Marquardt on Eq. (6) for u*. Stage 2 fits the model's critic
+    Stage 1 is the maximal-subsolution rule on the epoch's transitions, with ``basis`` (an
+    untrained B-spline or GP, ``DistillSettings.teacher``) as the basis: the QP for V, then the
+    actor fit of ``s.actor`` for u*. Stage 2 fits the model's critic
     to that V *and its gradient* (a Sobolev fit, so that ``jax.grad`` of the
     model's V carries the policy-relevant shape) and its actor to that u*, by
     Adam on minibatches of the visited states. Both stages see only the

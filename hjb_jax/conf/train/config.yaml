@@ -2,8 +2,9 @@
 defaults:
   - train_schema
   - element: rectangle
-  - trainer: default   # trainer=ppo / sb3_ppo also set model.type=ppo (trainer/ppo.yaml)
-  - model: gp          # after trainer: model=mlp / ppo pick their default trainer
+  - trainer: default   # the model's default trainer replaces it (model/*.yaml); a command-line trainer=... wins
+  - model: bspline     # the sparse critic (hjb_jax.models.bspline); model=gp: the dense GP, model=mlp, model=ppo
+  - optional hydra/trainer_model: ${trainer}   # trainer=ppo / sb3_ppo imply model.type=ppo (see there)
   - cost: default
   - robot: single_integrator   # robot=unicycle / double_integrator (after model: they pick model=bspline)
   - override hydra/launcher: joblib   # --multirun jobs run in parallel on the local cores

@@ -1,11 +1,23 @@
-# MLP default: the maximal subsolution, solved exactly in a GP basis (model.spacing,
-# model.lengthscale, ...) on one batch of 40,000 exploration transitions, then
-# projected onto the MLP by Adam: V and grad V (Sobolev fit) and u*
-# (hjb_jax.learn.rules.subsolution_distill). The primitive is a plain MLP.
-# Measured (static 4x2 rectangle, discount 0.1): V rel. RMSE 0.039, cosine 0.992;
-# the car at 0.8, discount 0: 0.051 / 0.995. First-order Adam on the HJB loss
-# alone (trainer=mlp_adam) reached 0.42 / 0.90.
-name: mlp
-rule: distill
-# trainer.distill.{fit_steps, fit_batch, lr, w_grad} and trainer.subsolution.* keep their
-# defaults (hjb_jax.learn.rules.DistillSettings / SubsolutionSettings).
+# @package _global_
+# MLP default: the maximal subsolution, solved exactly in the sparse B-spline basis of the
+# default model (model.knot_spacing, model.refine, ...; trainer.distill.teacher=gp: the dense GP
+# of model.spacing, model.lengthscale) on one batch of exploration transitions with the
+# B-spline trainer's budget and QP settings (trainer/bspline.yaml), then projected onto the MLP
+# by Adam: V and grad V (Sobolev fit) and u* (hjb_jax.learn.rules.subsolution_distill). The
+# primitive is a plain MLP. First-order Adam on the HJB loss alone (trainer=mlp_adam) reached
+# V rel. RMSE 0.42, cosine 0.90 on the static rectangle. Measured figures: the README.
+trainer:
+  name: mlp
+  rule: distill
+  n_envs: 8000
+  distill:
+    teacher: bspline
+  subsolution:
+    max_contacts: 8000
+    n_positivity: 4000
+    actor: linear
+    actor_cg_iters: 50
+    qp_dual_start: 1.0e-3
+  # trainer.distill.{fit_steps, fit_batch, lr, w_grad} keep their defaults (DistillSettings)
+env:
+  explore: u_star   # the B-spline teacher's exploration inputs (model/bspline.yaml)

@@ -3,8 +3,8 @@
 # (hjb_jax.baselines.sb3; needs pip install '.[sb3]'). Use: hjb-train trainer=sb3_ppo (sets model.type=ppo).
 # SB3's defaults (n_steps 2048 in total per rollout, batch 64, 10 epochs, lr 3e-4, tanh MLPs
 # 64x64); unroll_length is SB3's n_steps per env, batch = num_envs * unroll_length / num_minibatches.
-# Global package: the trainer's keys sit under trainer:, and the rule implies the PPO model
-# (model/gp.yaml leaves model.type alone, so this wins over model=gp).
+# Global package: the trainer's keys sit under trainer:; trainer_model/sb3_ppo.yaml sets the PPO
+# model (merged after the model group).
 trainer:
   name: sb3_ppo
   rule: sb3_ppo
@@ -20,5 +20,3 @@ trainer:
     normalize_observations: false
     activation: tanh
     # the rest: hjb_jax.config.schema.PPOConfig's defaults
-model:
-  type: ppo
