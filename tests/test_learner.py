@@ -264,41 +264,26 @@ def test_cli_bad_input_gives_one_line_and_exit_2(tmp_path):
 
 
 def test_small_mlp_run_gets_the_drift(small_cfg, tmp_path):
-    """MLP default trainer (maximal subsolution in a GP basis, then the Sobolev/Adam fit),
-    the car at 0.8, lambda = 0, half the data and 600 fit steps. Measured 0.068 / 0.990;
-    bar 0.15 / 0.92 (issue 3's MLP bar). V must be lower ahead than behind."""
+    """MLP default trainer (the maximal subsolution in the sparse B-spline basis,
+    ``trainer.distill.teacher=bspline``, then the Sobolev/Adam fit), the car at 0.8, lambda = 0,
+    CI-sized: 20,000 transitions, a coarse teacher grid (knots every 0.5 m, no refinement), 600
+    fit steps. Measured V rel. RMSE 0.051, cosine 0.989 (18 s); bar 0.10 / 0.97 (the shipped
+    budget: 0.018 / 0.997, README). The primitive is a plain MLP, and V is lower ahead than behind."""
     from hjb_jax.runs.pipeline import run
 
     cfg = small_cfg(**{"element.velocity": [0.8, 0.0], "discount": 0.0, "model.type": "mlp",
-                       "trainer.rule": "distill", "trainer.name": "mlp", "trainer.distill.fit_steps": 600})
+                       "trainer.rule": "distill", "trainer.name": "mlp", "trainer.distill.teacher": "bspline",
+                       "trainer.distill.fit_steps": 600, "model.knot_spacing": 0.5, "model.refine": 1.0,
+                       "env.explore": "u_star", "trainer.subsolution.actor": "linear",
+                       "trainer.subsolution.qp_dual_start": 1e-3})
     m = run(cfg, tmp_path)
     assert m["reference"] == "exact_moving"
-    assert m["value_rel_rmse"] <= 0.15, m
-    assert m["policy_cosine"] >= 0.92, m
+    assert m["value_rel_rmse"] <= 0.10, m
+    assert m["policy_cosine"] >= 0.97, m
     prim = load_primitive(tmp_path)
     assert type(prim.model).__name__ == "MLPModel"
     ahead, behind = np.asarray(prim.value(jnp.array([[3.5, 0.0], [-3.5, 0.0]])))
     assert ahead < behind
-
-
-def test_small_mlp_run_distills_a_bspline_teacher(small_cfg, tmp_path):
-    """trainer/mlp.yaml's teacher, the sparse B-spline critic (trainer.distill.teacher=bspline), on
-    the static rectangle, CI-sized: 20,000 transitions, a coarse grid (knots every 0.5 m, no
-    refinement), 600 fit steps. The primitive is a plain MLP within a bar of the exact Eq. (8)
-    value: measured V rel. RMSE 0.046, cosine 0.991; bar 0.08 / 0.97 (the shipped budget:
-    0.013 / 0.997, README)."""
-    from hjb_jax.runs.pipeline import run
-
-    cfg = small_cfg(**{"model.type": "mlp", "trainer.rule": "distill", "trainer.name": "mlp",
-                       "trainer.distill.teacher": "bspline", "trainer.distill.fit_steps": 600,
-                       "model.knot_spacing": 0.5, "model.refine": 1.0, "env.explore": "u_star",
-                       "trainer.subsolution.actor": "linear", "trainer.subsolution.qp_dual_start": 1e-3})
-    m = run(cfg, tmp_path)
-    assert m["reference"] == "exact_static"
-    assert m["value_rel_rmse"] <= 0.08, m
-    assert m["policy_cosine"] >= 0.97, m
-    prim = load_primitive(tmp_path)
-    assert type(prim.model).__name__ == "MLPModel"
 
 
 @pytest.mark.parametrize("velocity,q", [((0.0, 0.0), 0.5), ((0.8, 0.0), 0.5), ((0.3, -0.3), 1.0), ((0.0, 0.4), 0.2)])
