@@ -157,3 +157,32 @@ def test_periodic_interpolation_wraps():
 def test_axes_must_match_the_state():
     with pytest.raises(ValueError, match="axes must have one entry per state coordinate"):
         grid_solve_nd(Unicycle(), Circle(1.0), jnp.zeros(2), Q, 0.0, axes=default_axes(SingleIntegrator()))
+
+
+def test_unicycle_evaluation_headings_avoid_the_forward_reverse_ties():
+    """The unicycle's metric is well posed on ``evaluation_states``. Facing along an axis-aligned
+    face of the rectangle, a heading perpendicular to the face is a tie of driving forward and
+    reversing: u* is not unique there, and a reference's policy is an arbitrary pick. The
+    evaluation headings sit half a step off the axes, so two heading resolutions of the same
+    solver (24 and 48 nodes, static 4x2 rectangle, discount 0.1) agree there as on random
+    headings, and clearly better than on headings through the ties. Measured: cosine 0.975 on
+    the evaluation headings, 0.989 on random ones, 0.951 on the node headings -pi + 2 pi k / 16."""
+    from hjb_jax.reference.choice import N_EXTRA, evaluation_states
+
+    robot, shape = Unicycle(0.1), Rectangle(4.0, 2.0)
+    sols = [grid_solve_nd(robot, shape, jnp.zeros(2), Q, 0.1, axes=default_axes(robot, extent=4.5, n=37, n_theta=nt))
+            for nt in (24, 48)]
+    X = np.asarray(evaluation_states(shape, 3.5, 0.25, robot))
+    pos = X[: len(X) // N_EXTRA, :2]  # heading-major: every position at one heading, then the next
+    assert np.allclose(X[:: len(pos), 2], -np.pi + 2 * np.pi * (np.arange(N_EXTRA) + 0.5) / N_EXTRA, atol=1e-6)
+    on_nodes = np.c_[np.repeat(pos, N_EXTRA, 0), np.tile(-np.pi + 2 * np.pi * np.arange(N_EXTRA) / N_EXTRA, len(pos))]
+    rand = np.c_[np.repeat(pos, N_EXTRA, 0), np.random.default_rng(0).uniform(-np.pi, np.pi, len(X))]
+    L = np.sqrt(np.asarray(robot.R))
+
+    def cos(x):
+        a, b = (np.asarray(s.policy(jnp.asarray(x))) @ L for s in sols)
+        return float(np.mean(np.sum(a * b, 1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)))
+
+    c_eval, c_rand, c_nodes = cos(X), cos(rand), cos(on_nodes)
+    assert c_eval >= 0.96 and abs(c_eval - c_rand) <= 0.02, (c_eval, c_rand)
+    assert c_nodes <= c_eval - 0.02, (c_nodes, c_eval)

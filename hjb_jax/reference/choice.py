@@ -30,8 +30,8 @@ class Reference(NamedTuple):
     def on_grid(self, shape: Shape, radius: float, spacing: float = 0.1):
         """``(states (N, n), V_ref (N,), u_ref (N, m))`` on the evaluation disc outside the element:
         the 2-D lattice of ``spacing``, and for a robot with more coordinates each position with
-        :data:`N_EXTRA` headings (evenly spaced) or relative velocities (a fixed spiral filling
-        the ball ``|w| <= speed_max``)."""
+        :data:`N_EXTRA` headings (evenly spaced, half a step off the axes) or relative velocities (a
+        fixed spiral filling the ball ``|w| <= speed_max``)."""
         grid = evaluation_states(shape, radius, spacing, self.robot, self.speed_max)
         V, u = self.fn(grid)
         return grid, V, u
@@ -46,7 +46,12 @@ def evaluation_states(shape: Shape, radius: float, spacing: float = 0.1, robot: 
     extra = robot.periodic[2:]
     k = np.arange(N_EXTRA)
     if all(extra):
-        rest = np.stack([-np.pi + 2 * np.pi * k / N_EXTRA] * len(extra), -1)
+        # Half a step off the axes: a heading perpendicular to an axis-aligned face is a tie of the
+        # forward and the reverse option, where u* is not unique (MATH.md section 8: reversing is
+        # allowed) and any reference's policy there is an arbitrary pick. On the headings -pi +
+        # 2 pi k / 16 the grid reference at 32 and at 64 heading nodes agreed to a policy cosine of
+        # only 0.938 (static 4x2 rectangle); half a step off, 0.982 (random headings: 0.985).
+        rest = np.stack([-np.pi + 2 * np.pi * (k + 0.5) / N_EXTRA] * len(extra), -1)
     elif len(extra) == 2 and not any(extra):  # a relative velocity: a sunflower spiral in the ball
         r = speed_max * np.sqrt((k + 0.5) / N_EXTRA)
         a = k * np.pi * (3 - np.sqrt(5))
