@@ -18,7 +18,7 @@ Learners:
   smallest of 10k, 20k and 40k transitions whose seed-0 run reaches each target
   (cosine alone; both), and the repeats run at that budget;
 - ``bspline``: HJB with the cubic B-spline critic (``model=bspline``, sparse QP rows),
-  one-shot like ``gp``; its budgets are 40k, 100k, 200k and 400k transitions (its default);
+  one-shot like ``gp``; its budgets are 10k, 20k, 40k, 100k, 200k and 400k transitions (its default);
 - ``paper``: HJB-GP with the paper's protocol (Adam on Eq. (6));
 - ``mlp``: HJB-MLP, its default trainer at its default budget;
 - ``ppo``: brax PPO (``trainer=ppo``) through the brax face of the element env;
@@ -145,9 +145,10 @@ def reached(trace: list[dict], both: bool = True) -> dict | None:
     return None
 
 
-# Budgets (episodes of 50 steps) tried in turn for the one-shot trainers: 10k, 20k, 40k transitions for
-# the GP (its default is 40k), 40k, 100k, 200k, 400k for the B-spline (its default is 400k).
-BUDGETS = {"gp": (200, 400, 800), "bspline": (800, 2000, 4000, 8000)}
+# Budgets (episodes of 50 steps) tried in turn for the one-shot trainers, smallest first, by the same rule
+# for both: 10k, 20k, 40k transitions for the GP (its default is 40k), and 10k, 20k, 40k, 100k, 200k, 400k
+# for the B-spline (its default is 400k).
+BUDGETS = {"gp": (200, 400, 800), "bspline": (200, 400, 800, 2000, 4000, 8000)}
 
 
 def one_shot_budgets(learner: str, cap: float) -> dict[str, tuple[int, dict]]:

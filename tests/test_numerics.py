@@ -64,3 +64,19 @@ def test_float32_and_float64_training_agree():
     print(f"\nf32 vs f64 over {grid.shape[0]} points: V gap {dV:.2e}, u* gap {du:.2e} (relative to the max)")
     assert dV <= V_RTOL, dV
     assert du <= U_RTOL, du
+
+
+def test_policy_cosine_is_a_cosine_for_tiny_huge_and_zero_inputs():
+    """``metrics``' policy cosine for rows of 1e-20 (their squares fall below float32's normal
+    range, which XLA flushes to zero: the plain quotient gave 1e4 for a degenerate actor), of
+    1e30, and of 0: each row's cosine is that of the same direction at unit size, 0 for a zero
+    row, and the mean is in [-1, 1]."""
+    import jax.numpy as jnp
+
+    from hjb_jax.reference.exact import metrics
+
+    u_ref = jnp.array([[1.0, 0.0], [0.0, 2.0], [3.0, 4.0], [1.0, 1.0], [1.0, 0.0]])
+    u = jnp.array([[1e-20, 0.0], [0.0, -5e-21], [3e30, 4e30], [0.0, 0.0], [1e-20, 1e-20]])
+    m = metrics(jnp.ones(5), u, jnp.ones(5), u_ref)
+    expected = (1.0 - 1.0 + 1.0 + 0.0 + 2**-0.5) / 5
+    assert abs(float(m["policy_cosine"]) - expected) <= 1e-6, m

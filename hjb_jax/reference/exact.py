@@ -365,6 +365,20 @@ def evaluation_grid(
     return jnp.asarray(pts[keep], dtype=jnp.result_type(float))
 
 
+def _cosine(a: Float[Array, "N m"], b: Float[Array, "N m"]) -> Float[Array, " N"]:
+    """Row-wise cosine in [-1, 1], 0 where either row is 0. Each row is first scaled by its largest
+    entry: a row of size 1e-20 squares to below float32's normal range, which XLA flushes to 0,
+    and the plain quotient then gave cosines of 1e4 for a degenerate actor (measured)."""
+
+    def unit(v):
+        s = jnp.max(jnp.abs(v), axis=-1, keepdims=True)
+        v = v / jnp.where(s > 0, s, 1.0)
+        n = _norm(v)[..., None]
+        return v / jnp.where(n > 0, n, 1.0)
+
+    return jnp.clip(jnp.sum(unit(a) * unit(b), axis=-1), -1.0, 1.0)
+
+
 def metrics(
     V: Float[ArrayLike, " N"],
     u: Float[ArrayLike, "N 2"],
@@ -387,10 +401,9 @@ def metrics(
     rmse = jnp.sqrt(jnp.mean((V - V_ref) ** 2))
     rel = rmse / jnp.maximum(jnp.sqrt(jnp.mean(V_ref**2)), 1e-30)
     nr = _norm(u_ref)
-    nu = _norm(u)
     keep = nr >= 1e-6
     count = jnp.maximum(jnp.sum(keep), 1)
-    cos = jnp.sum(u * u_ref, axis=-1) / jnp.maximum(nr * nu, 1e-30)
+    cos = _cosine(u, u_ref)
     err = _norm(u - u_ref) / jnp.maximum(nr, 1e-6)
     return {
         "value_rel_rmse": rel,
