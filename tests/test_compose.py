@@ -447,3 +447,59 @@ def test_exact_controller_runs_the_composer_on_exact_primitives(tmp_path):
     assert m["controller"] == "exact" and m["collision_rate"] == 0.0 and m["success_rate"] >= 0.75
     with pytest.raises(ConfigError, match="exact_q"):
         validate_compose(ComposeConfig(controller="exact", exact_q=0.0))
+
+
+@pytest.mark.parametrize("r", [0.2, 0.5])
+def test_clearance_level_is_the_exact_value_on_the_offset_curve(r):
+    """A clearance in metres becomes each primitive's own level (issue 17, item 6). Static
+    elements at discount 0 have ``V = sqrt(2 q) d`` (Eq. (8), independent of the sampling), so
+    the level is ``sqrt(2 q) r``. For the car at 0.8 (Eq. (9)) the level is the largest V at
+    distance r (behind the car): brute force on a 0.01 m lattice sandwiches it between the largest
+    V just inside and just outside the curve, and no state nearer than r to the car is safe
+    (V < level on the lattice)."""
+    from hjb_jax.element.geometry import Polygon
+    from hjb_jax.element.shapes import sdf_of
+
+    q = 0.5
+    for shape in (Rectangle(4.0, 2.0), Circle(1.0), Polygon([[0, 0], [2, 0], [2, 2], [1, 1], [0, 2]])):
+        level = Cm.clearance_level(exact_primitive(shape, (0.0, 0.0), q, 0.0), r)
+        assert abs(level - math.sqrt(2 * q) * r) <= 2e-3 * r, (type(shape).__name__, level)
+    car = exact_primitive(Rectangle(4.0, 2.0), (0.8, 0.0), q, 0.0)
+    level = Cm.clearance_level(car, r)
+    g = np.stack(np.meshgrid(np.arange(-3.0, 3.0, 0.01), np.arange(-2.0, 2.0, 0.01)), -1).reshape(-1, 2)
+    d = np.asarray(sdf_of(car.shape, jnp.asarray(g, jnp.float32)))
+    V = np.asarray(car.value(jnp.asarray(g, jnp.float32)))
+    below, above = (d >= r - 0.005) & (d <= r), (d >= r) & (d <= r + 0.005)  # bands around the curve
+    assert V[below].max() <= level * (1 + 1e-3) and level <= V[above].max() * (1 + 1e-3), \
+        (V[below].max(), level, V[above].max())
+    assert level > 1.5 * math.sqrt(2 * q) * r  # behind the moving car V is larger than static
+    inner = (d > 0) & (d < r - 0.005)
+    assert np.all(V[inner] < level), V[inner].max()
+
+
+def test_clearance_keeps_the_distance_in_closed_loop_and_is_validated(tmp_path):
+    """hjb-compose clearance=0.3 (controller=exact, 16 seeds of the paper's street): every step
+    keeps the agent's centre at least 0.3 m from every car (min_clearance, the gap between the
+    agent's disc and a car, >= 0.3 - agent_radius), and metrics.json records the level the car
+    primitive got. Bad input: a clearance within the agent's radius, one for the oracle, one
+    beyond the primitive's trusted disc, and a double-integrator primitive, each refused by name."""
+    from hjb_jax.checks import ConfigError
+    from hjb_jax.config.compose import ComposeConfig, validate_compose
+    from hjb_jax.element.robots import DoubleIntegrator
+    from hjb_jax.runs.compose import run_compose as run
+
+    cfg = ComposeConfig(controller="exact", episodes=16, out_dir=str(tmp_path), figures=False, gif=False,
+                        timing_calls=20, clearance=0.3)
+    m = run(cfg)
+    assert m["collision_rate"] == 0.0 and m["min_clearance"] >= 0.3 - cfg.scenario.agent_radius - 1e-3, m
+    assert m["clearance"] == 0.3 and len(m["V_min_per_primitive"]) == 1 and m["V_min_per_primitive"][0] > 0.3
+    with pytest.raises(ConfigError, match="clearance .* must exceed scenario.agent_radius"):
+        validate_compose(ComposeConfig(controller="exact", clearance=0.05))
+    with pytest.raises(ConfigError, match="oracle_margin"):
+        validate_compose(ComposeConfig(controller="oracle", clearance=0.3))
+    car = exact_primitive(Rectangle(4.0, 2.0), (0.8, 0.0), 0.5, 0.0)
+    with pytest.raises(ValueError, match="outside its trusted disc"):
+        Cm.clearance_level(car, 3.0)
+    di = eqx.tree_at(lambda p: p.robot, car, DoubleIntegrator(), is_leaf=lambda x: x is None)
+    with pytest.raises(ValueError, match="give V_min instead"):
+        Cm.clearance_level(di, 0.3)

@@ -77,6 +77,8 @@ class ObstacleGroup(eqx.Module):
         velocity: (n, 2) world velocities ``v_j``, or None for a robot whose relative state does
             not read them (the single integrator, the unicycle: one argument fewer per call).
         c: (n,) CBF rates.
+        V_min: () this group's safety level (the composer's ``V_min``, or the level that
+            :func:`clearance_level` gives the clearance in metres).
         index: static positions of these obstacles in ``element_positions``.
     """
 
@@ -84,6 +86,7 @@ class ObstacleGroup(eqx.Module):
     heading: Float[Array, " n"]
     velocity: Float[Array, "n 2"] | None
     c: Float[Array, " n"]
+    V_min: Float[Array, ""]
     index: tuple[int, ...] = eqx.field(static=True)
 
 
@@ -98,7 +101,8 @@ class Composer(eqx.Module):
         goal_velocity: (2,) goal world velocity (None where the relative state does not read it).
         groups: obstacle groups (one per distinct primitive).
         p: () sharpening exponent, ``0 < p <= 1`` (the paper's ``q``).
-        V_min: () safety level, ``h = V^p - V_min``.
+        V_min: () safety level, ``h = V^p - V_min`` (each group keeps its own, ``ObstacleGroup.V_min``:
+            this one unless the composer was made with a clearance in metres).
         u_max: () input bound of Eq. (12).
         domain_margin: () an obstacle is active iff ``|x_j| <= domain_radius - domain_margin``.
         pullback: () fraction of the goal's domain radius onto which the goal state is pulled.
@@ -181,7 +185,8 @@ class ComposeInfo(NamedTuple):
 
 def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
                   V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
-                  pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1) -> Composer:
+                  pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1,
+                  clearance: float | None = None) -> Composer:
     """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
 
     The defaults were tuned for GP primitives from the default trainer (q = 0.5,
@@ -208,6 +213,11 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         pullback: the goal state is pulled onto ``pullback * goal.domain_radius``, in (0, 1].
         v_floor: floor on ``V`` in Eq. (11), > 0.
         sign: +1 (default). -1 reproduces the paper's printed sign (an erratum; tests only).
+        clearance: a safety margin in metres (the agent's radius plus a margin), or None. Given,
+            each obstacle primitive gets its own level, :func:`clearance_level`: the smallest
+            ``V_min`` whose safe set ``V^p >= V_min`` leaves out every state within
+            ``clearance`` of the element, read along the primitive's own level sets (``V_min``
+            is then unused).
     """
     goals = [e for e in elements if e.role == "goal"]
     obstacles = [e for e in elements if e.role == "obstacle"]
@@ -247,13 +257,17 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         by_prim.setdefault(id(e.primitive), []).append(j)
     f32 = jnp.float32
     reads_vel = _relative_state_reads_velocity(robot)
+    levels = {k: float(V_min) if clearance is None else
+              clearance_level(obstacles[idx[0]].primitive, clearance, p=p, domain_margin=domain_margin,
+                              name=obstacles[idx[0]].name or f"obstacle {idx[0]}")
+              for k, idx in by_prim.items()}
     groups = tuple(
         ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
                       heading=jnp.asarray([obstacles[j].heading for j in idx], f32),
                       velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2)
                       if reads_vel else None,
-                      c=jnp.asarray(cs[idx], f32), index=tuple(idx))
-        for idx in by_prim.values())
+                      c=jnp.asarray(cs[idx], f32), V_min=f32(levels[k]), index=tuple(idx))
+        for k, idx in by_prim.items())
     scaled = type(robot).R is not Robot.R
     eye = jnp.eye(int(robot.input_dim), dtype=f32)
     scale = jnp.asarray(jax.vmap(robot.scale_input, out_axes=1)(eye), f32) if scaled else None  # columns: images of e_i
@@ -263,6 +277,73 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     groups=groups, p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled))
+
+
+def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain_margin: float = 1.0,
+                    name: str = "obstacle", n_boundary: int = 256, n_directions: int = 48) -> float:
+    """The safety level ``V_min`` (for ``h = V^p - V_min``) that keeps the agent ``clearance``
+    metres from the element, read along the primitive's own level sets (issue 17, item 6).
+
+    It is ``(max V)^p`` over the offset curve ``{x : sdf(x) = clearance}`` in the primitive's
+    frame: every safe state ``V >= max V`` lies outside the ``clearance``-neighbourhood of the
+    element wherever V grows outward along the rays from the element (tested against the exact
+    static and moving values). The curve is sampled by moving the points ``b + clearance e``
+    (``b`` on the boundary, ``e`` in ``n_directions`` directions) along their normal rays onto
+    distance ``clearance``; a unicycle primitive is read at 16 headings per point (the largest
+    counts). Not jittable.
+
+    Raises:
+        ValueError: ``clearance`` is not finite and > 0; the curve leaves the primitive's trusted
+            disc (``domain_radius - domain_margin``); the primitive's state has coordinates other
+            than the position and periodic headings (the double integrator: its V depends on the
+            relative velocity, so a distance is no level of it; give ``V_min``).
+    """
+    from hjb_jax.element.shapes import sdf_of
+
+    if not (math.isfinite(clearance) and clearance > 0.0):
+        raise ValueError(f"clearance must be > 0 metres (got {clearance})")
+    robot = prim.robot
+    periodic = tuple(robot.periodic)
+    if not all(periodic[2:]):
+        raise ValueError(f"{name}: clearance in metres needs a primitive whose state is the position (and "
+                         f"headings); robot {robot.name!r} has other coordinates: give V_min instead")
+    shape = prim.shape
+    b = np.asarray(shape.boundary_points(n_boundary), np.float64)
+    a = 2 * np.pi * np.arange(n_directions) / n_directions
+    cand = (b[:, None, :] + clearance * np.stack([np.cos(a), np.sin(a)], -1)[None]).reshape(-1, 2)
+    # each candidate moved along its own normal ray onto distance ``clearance`` (closest point + r e)
+    near = np.asarray(_closest(shape, jnp.asarray(cand, jnp.float32)), np.float64)
+    e = cand - near
+    norm = np.linalg.norm(e, axis=1)
+    ring = (near + clearance * e / np.maximum(norm, 1e-12)[:, None])[norm > 1e-6]
+    sd = np.asarray(sdf_of(shape, jnp.asarray(ring, jnp.float32)))
+    ring = ring[np.abs(sd - clearance) <= 1e-3 * max(clearance, 1.0)]  # off where another face is nearer
+    if len(ring) == 0:
+        raise ValueError(f"{name}: no point of the shape's {clearance:g} m offset curve was found")
+    trusted = float(prim.domain_radius) - float(domain_margin)
+    far = float(np.max(np.linalg.norm(ring, axis=1)))
+    if far > trusted:
+        raise ValueError(f"{name}: clearance {clearance:g} m reaches {far:.2f} m from the element's "
+                         f"centre, outside its trusted disc ({trusted:.2f} m = domain_radius - domain_margin)")
+    x = ring
+    if len(periodic) > 2:
+        k = len(periodic) - 2
+        th = -np.pi + 2 * np.pi * (np.arange(16) + 0.5) / 16
+        x = np.concatenate([np.c_[ring, np.tile(t, (len(ring), k))] for t in th])
+    V = np.asarray(_values(prim.model, jnp.asarray(x, jnp.float32)))
+    if not np.all(np.isfinite(V)):
+        raise ValueError(f"{name}: the primitive's V is not finite on the clearance curve")
+    return float(max(float(V.max()), 0.0) ** p)
+
+
+@eqx.filter_jit
+def _values(model, x):
+    return model.value(x)
+
+
+@eqx.filter_jit
+def _closest(shape, x):
+    return shape.closest_point(x)
 
 
 def _relative_state_reads_velocity(robot: Robot) -> bool:
@@ -372,7 +453,7 @@ def _group_rows(composer: Composer, agent_state, pos):
         vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
         x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, vel)  # (n, d)
         V, us = prim.model.value_policy(x)
-        a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, composer.V_min, composer.v_floor,
+        a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                               composer.sign)
         a = from_element_frame(robot, a_loc, grp.heading)
         ok = jnp.isfinite(b)

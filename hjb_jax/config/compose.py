@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 from hjb_jax.checks import ConfigError, check_finite, check_int_at_least, check_nonneg, check_positive
 from hjb_jax.config.schema import RobotConfig
@@ -13,8 +14,10 @@ from hjb_jax.scenarios.street import StreetCrossing, validate_street_crossing
 class ComposeConfig:
     """Every key of ``hjb-compose`` (Hydra structured config: unknown keys fail).
 
-    ``p``, ``c``, ``V_min``, ``domain_margin`` and ``pullback`` configure the learned
-    composer (:func:`hjb_jax.compose.composer.make_composer`); ``c`` is also the oracle's CBF
+    ``p``, ``c``, ``V_min``, ``clearance``, ``domain_margin`` and ``pullback`` configure the learned
+    composer (:func:`hjb_jax.compose.composer.make_composer`); ``clearance`` (metres from the
+    agent's centre, so the agent's radius plus a margin) replaces ``V_min`` by each obstacle
+    primitive's own level (:func:`hjb_jax.compose.composer.clearance_level`); ``c`` is also the oracle's CBF
     rate and ``oracle_margin`` its distance margin beyond the agent radius. ``robot`` is the
     agent's robot; learned primitives must have been trained for it.
     """
@@ -32,6 +35,7 @@ class ComposeConfig:
     p: float = 1.0
     c: float = 1.0
     V_min: float = 0.6
+    clearance: Optional[float] = None
     domain_margin: float = 1.0
     pullback: float = 0.6
     oracle_margin: float = 0.05
@@ -64,6 +68,14 @@ def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
     if not 0.0 < check_finite("pullback", cfg.pullback) <= 1.0:
         raise ConfigError(f"pullback must be in (0, 1] (got {cfg.pullback})")
     validate_street_crossing(cfg.scenario)
+    if cfg.clearance is not None:
+        if cfg.controller == "oracle":
+            raise ConfigError("clearance sets the learned / exact composer's levels; the oracle keeps "
+                              "oracle_margin metres beyond the agent's radius (leave clearance null)")
+        r = check_positive("clearance", cfg.clearance)
+        if r <= float(cfg.scenario.agent_radius):
+            raise ConfigError(f"clearance ({r:g} m) must exceed scenario.agent_radius "
+                              f"({float(cfg.scenario.agent_radius):g} m): it is measured from the agent's centre")
     robot = build_robot(cfg)
     if cfg.controller == "exact" and robot.name != "single_integrator":
         raise ConfigError(f"controller=exact needs robot=single_integrator (the closed forms of MATH.md "
