@@ -503,3 +503,42 @@ def test_clearance_keeps_the_distance_in_closed_loop_and_is_validated(tmp_path):
     di = eqx.tree_at(lambda p: p.robot, car, DoubleIntegrator(), is_leaf=lambda x: x is None)
     with pytest.raises(ValueError, match="give V_min instead"):
         Cm.clearance_level(di, 0.3)
+
+
+def test_symmetric_head_on_deadlock_is_resolved_by_the_tangent_rule():
+    """A static disc exactly between the start and the goal (exact primitives, Eq. (8)): the goal
+    term points through the disc's centre, so the CLF-CBF QP has an equilibrium on the safe set's
+    boundary and the agent stops there (MATH.md section 11). ``deadlock=tangent`` detects it
+    (a binding row of a static element, no progress) and turns the goal term along the row's
+    boundary (counter-clockwise on the exact tie): the agent goes round and reaches the goal,
+    never closer to the disc than the safe set allows. Without the rule it stops at (0, 3.7),
+    6.3 m from the goal."""
+    from hjb_jax.compose.spec import ElementSpec
+
+    goal = exact_primitive(Rectangle(2.0, 2.0), (0.0, 0.0), 0.5, 0.0, kind="goal")
+    disc = exact_primitive(Circle(1.0), (0.0, 0.0), 0.5, 0.0, kind="obstacle")
+    specs = [ElementSpec(goal, position=(0.0, 10.0), role="goal"),
+             ElementSpec(disc, position=(0.0, 5.0), role="obstacle", name="disc")]
+    dt, steps = 0.1, 300
+
+    def run(rule):
+        comp = Cm.make_composer(specs, V_min=0.3, deadlock=rule)
+        pos = jnp.asarray([[0.0, 5.0]], jnp.float32)
+
+        def body(x, _):
+            u, info = Cm.compose_step(comp, x, pos)
+            return x + dt * u, (x, info.deadlock)
+
+        x, (xs, fired) = jax.lax.scan(body, jnp.zeros(2, jnp.float32), None, length=steps)
+        return np.asarray(x), np.asarray(xs), np.asarray(fired)
+
+    x0, xs0, fired0 = run("none")
+    assert not fired0.any()
+    assert np.linalg.norm(x0 - [0.0, 10.0]) > 4.0 and abs(float(x0[0])) < 1e-3, x0  # stuck on the axis
+    x1, xs1, fired1 = run("tangent")
+    assert fired1.any()
+    assert np.max(np.abs(x1 - [0.0, 10.0])) <= 1.0, x1  # inside the 2x2 goal square
+    gap = np.linalg.norm(xs1 - [0.0, 5.0], axis=1) - 1.0
+    assert gap.min() >= 0.3 - 0.02, gap.min()  # V = sqrt(2q) d >= V_min = 0.3 held (d >= 0.3)
+    with pytest.raises(ValueError, match="deadlock must be none or tangent"):
+        Cm.make_composer(specs, deadlock="wiggle")

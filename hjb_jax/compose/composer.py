@@ -114,6 +114,9 @@ class Composer(eqx.Module):
         sign: static +1 (Eq. (11), corrected) or -1 (the paper's printed sign, for tests only).
         scaled: static; False when the robot's ``R`` is ``I`` by construction (its class keeps
             ``Robot.R``): Eq. (12) is then solved in ``u`` itself, with no scaling.
+        deadlock: static ``none`` or ``tangent`` (:func:`_tangent_goal`).
+        moving: static, per obstacle (``element_positions`` order): its primitive was trained
+            on a moving element.
     """
 
     robot: Robot
@@ -133,6 +136,8 @@ class Composer(eqx.Module):
     v_floor: float = eqx.field(static=True, default=1e-6)
     sign: int = eqx.field(static=True, default=1)
     scaled: bool = eqx.field(static=True, default=False)
+    deadlock: str = eqx.field(static=True, default="none")
+    moving: tuple[bool, ...] = eqx.field(static=True, default=())
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
@@ -171,6 +176,8 @@ class ComposeInfo(NamedTuple):
             position was NaN/inf or a model gave NaN/inf inside its trusted disc.
         violation: () largest normalised row violation of the returned ``u`` (in the scaled
             input ``w = R^{1/2} u`` where the robot's ``R`` is not ``I``).
+        deadlock: () bool, the deadlock rule replaced ``u_g`` at this step (``deadlock=tangent``;
+            always False otherwise and for the oracle).
     """
 
     V: Float[Array, " J"]
@@ -181,12 +188,13 @@ class ComposeInfo(NamedTuple):
     u_goal: Float[Array, " m"]
     feasible: Bool[Array, ""]
     violation: Float[Array, ""]
+    deadlock: Bool[Array, ""] = False
 
 
 def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
                   V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
                   pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1,
-                  clearance: float | None = None) -> Composer:
+                  clearance: float | None = None, deadlock: str = "none") -> Composer:
     """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
 
     The defaults were tuned for GP primitives from the default trainer (q = 0.5,
@@ -218,8 +226,13 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
             ``V_min`` whose safe set ``V^p >= V_min`` leaves out every state within
             ``clearance`` of the element, read along the primitive's own level sets (``V_min``
             is then unused).
+        deadlock: ``none`` (default) or ``tangent``: where a binding obstacle row holds the agent
+            away from the goal, the goal input is turned along that row's boundary
+            (:func:`_tangent_goal`; issue 17, item 3).
     """
     goals = [e for e in elements if e.role == "goal"]
+    if deadlock not in ("none", "tangent"):
+        raise ValueError(f"deadlock must be none or tangent (got {deadlock!r})")
     obstacles = [e for e in elements if e.role == "obstacle"]
     if len(goals) != 1:
         raise ValueError(f"a scene needs exactly one goal element (got {len(goals)})")
@@ -276,7 +289,9 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     goal_heading=f32(g.heading), goal_velocity=jnp.asarray(g.velocity, f32) if reads_vel else None,
                     groups=groups, p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
                     pullback=f32(pullback), scale=scale, unscale=unscale,
-                    n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled))
+                    n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
+                    deadlock=deadlock,
+                    moving=tuple(bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
 
 
 def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain_margin: float = 1.0,
@@ -530,15 +545,55 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
         finite = finite & jnp.isfinite(u_goal[k])
     u_goal = jnp.where(finite, u_goal, 0.0)
     if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
-        w = qcqp.solve(_mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G), rhs, composer.u_max)
-        sol = w._replace(u=_mat_vec(composer.unscale, w.u))
+        w_goal, Gw = _mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G)
     else:
-        sol = qcqp.solve(u_goal, G, rhs, composer.u_max)
+        w_goal, Gw = u_goal, G
+    sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
+    stuck = jnp.zeros((), bool)
+    if composer.deadlock == "tangent":
+        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool)
+                                   if composer.moving else jnp.zeros(composer.n_obstacles, bool), composer.u_max)
+    if composer.scaled:
+        sol = sol._replace(u=_mat_vec(composer.unscale, sol.u))
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,
     # obstacle or goal position, or a model output that is non-finite inside its trusted
     # disc, leaves rows out of the QP (and a non-finite u_g is read as 0): ``feasible`` is
     # then False. With a NaN agent position every row is out and u = 0.
     inputs_ok = jnp.all(jnp.isfinite(agent_state)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
     info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
-                       feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation)
+                       feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation, deadlock=stuck)
     return sol.u, info
+
+
+def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 0.1, slack_tol: float = 1e-3):
+    """The deadlock rule ``deadlock=tangent`` (issue 17, MATH.md section 11), in the scaled input.
+
+    CLF-CBF QPs have equilibria on the safe set's boundary where a binding row cancels the goal
+    term (Reis, Aguiar and Tabuada 2020). Detected without memory, from this step's QP alone:
+    a row binds at the solution ``w`` (slack within ``slack_tol``), the QP is feasible, ``u_g``
+    is not zero, and the agent makes no progress toward the goal: its speed along ``w_g``
+    (``Vdot`` of the goal primitive is ``-w_g . w``, Eq. (10)) is below ``-progress u_max``
+    (driven away from the goal, as when a car pushes the agent along its lane), or below
+    ``+progress u_max`` against a static element (an equilibrium that waiting cannot undo,
+    unlike a moving car that will pass). Resolved by a rotating goal term: ``w_g`` is replaced
+    by the binding row's boundary tangent at the same speed, on the side of ``w_g`` (ties turn
+    counter-clockwise, so a symmetric head-on case does not stall), and the QP is solved again;
+    its solution is kept where it is feasible. Stateless, so jittable and vmappable.
+
+    Returns ``(solution, fired)``."""
+    w = sol.u
+    ng = jnp.sqrt(w_goal[0] * w_goal[0] + w_goal[1] * w_goal[1])
+    speed = (w[0] * w_goal[0] + w[1] * w_goal[1]) / jnp.maximum(ng, 1e-12)
+    slack = jnp.where(active, rhs - (G[:, 0] * w[0] + G[:, 1] * w[1]), jnp.inf)
+    slack = slack / jnp.maximum(jnp.sqrt(G[:, 0] ** 2 + G[:, 1] ** 2), 1e-12)
+    j = jnp.argmin(slack)
+    binds = slack[j] <= slack_tol
+    limit = jnp.where(moving[j], -progress, progress) * u_max
+    fired = binds & sol.feasible & (ng > 1e-3) & (speed < limit)
+    a = G[j] / jnp.maximum(jnp.sqrt(G[j, 0] ** 2 + G[j, 1] ** 2), 1e-12)
+    t = jnp.stack([-a[1], a[0]])  # counter-clockwise of the row's outward normal
+    side = t[0] * w_goal[0] + t[1] * w_goal[1]
+    t = jnp.where(side < 0, -t, t)
+    alt = qcqp.solve(jnp.minimum(ng, u_max) * t, G, rhs, u_max)
+    use = fired & alt.feasible
+    return jax.tree.map(lambda x, y: jnp.where(use, y, x), sol, alt), use

@@ -180,7 +180,8 @@ def _finish(oracle, u_nom, G, rhs, d, h, active, s, pos):
     # distance test fails), so flag the step instead of reporting it feasible.
     inputs_ok = jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(pos))
     info = ComposeInfo(V=d, h=jnp.where(active, h, 0.0), active=active, G=G, rhs=rhs,
-                       u_goal=u_nom, feasible=sol.feasible & inputs_ok, violation=sol.violation)
+                       u_goal=u_nom, feasible=sol.feasible & inputs_ok, violation=sol.violation,
+                       deadlock=jnp.zeros((), bool))
     return sol.u, info
 
 

@@ -36,6 +36,7 @@ class ComposeConfig:
     c: float = 1.0
     V_min: float = 0.6
     clearance: Optional[float] = None
+    deadlock: str = "none"  # none | tangent (hjb_jax.compose.composer._tangent_goal)
     domain_margin: float = 1.0
     pullback: float = 0.6
     oracle_margin: float = 0.05
@@ -68,6 +69,8 @@ def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
     if not 0.0 < check_finite("pullback", cfg.pullback) <= 1.0:
         raise ConfigError(f"pullback must be in (0, 1] (got {cfg.pullback})")
     validate_street_crossing(cfg.scenario)
+    if cfg.deadlock not in ("none", "tangent"):
+        raise ConfigError(f"deadlock must be none or tangent (got {cfg.deadlock!r})")
     if cfg.clearance is not None:
         if cfg.controller == "oracle":
             raise ConfigError("clearance sets the learned / exact composer's levels; the oracle keeps "

@@ -46,7 +46,8 @@ def build_controller(cfg: ComposeConfig, scene):
     try:
         specs = element_specs(scene, goal, car)
         return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
-                             domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance)
+                             domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
+                             deadlock=cfg.deadlock)
     except ValueError as e:
         raise ConfigError(f"obstacle={cfg.obstacle}: {e}") from None
 
@@ -113,6 +114,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     if cfg.controller in ("learned", "exact"):
         metrics.update({"p": float(cfg.p), "c": float(cfg.c), "V_min": float(cfg.V_min),
                         "clearance": None if cfg.clearance is None else float(cfg.clearance),
+                        "deadlock": cfg.deadlock,
                         "V_min_per_primitive": [float(g.V_min) for g in controller.groups],
                         "domain_margin": float(cfg.domain_margin), "pullback": float(cfg.pullback)})
     else:

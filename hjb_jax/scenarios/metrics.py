@@ -33,7 +33,9 @@ def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[st
     (mean over episodes of each episode's smallest gap), mean_steps_to_goal
     (successful episodes; None if none), cbf_violation_rate (see
     :func:`cbf_violations`; over steps whose successor was taken), cbf_tol,
-    infeasible_rate (QP reported infeasible, over steps taken).
+    infeasible_rate (QP reported infeasible, over steps taken), and the deadlock rule's
+    counts (``deadlock=tangent``): deadlock_steps (steps it fired), deadlock_episodes
+    (episodes where it fired) and deadlock_resolved (of those, the ones that reached the goal).
     """
     status = np.asarray(ep.status)
     B = status.shape[0]
@@ -59,4 +61,13 @@ def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[st
         "cbf_violation_rate": float(viol.sum() / max(n_pairs, 1)),
         "cbf_tol": float(cbf_tol),
         "infeasible_rate": float((~feas & alive).sum() / max(int(alive.sum()), 1)),
+        **_deadlocks(ep, succ),
     }
+
+
+def _deadlocks(ep: Episode, succ: np.ndarray) -> dict[str, int]:
+    if ep.deadlock is None:
+        return {}
+    fired = np.asarray(ep.deadlock).any(axis=1)
+    return {"deadlock_steps": int(np.asarray(ep.deadlock).sum()), "deadlock_episodes": int(fired.sum()),
+            "deadlock_resolved": int((fired & succ).sum())}

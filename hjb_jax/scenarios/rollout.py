@@ -29,6 +29,7 @@ class Episode(NamedTuple):
         feasible: (T,) QP feasibility at step k.
         clearance: (T+1,) ``min_j sdf_j - agent_radius``.
         alive: (T,) bool, step k was taken (the episode had not ended before it).
+        deadlock: (T,) bool, the composer's deadlock rule fired at step k.
         status: () 0 timeout, 1 success, 2 collision.
         steps: () steps taken until termination (T on timeout).
     """
@@ -43,6 +44,7 @@ class Episode(NamedTuple):
     alive: Bool[Array, " T"]
     status: Int[Array, ""]
     steps: Int[Array, ""]
+    deadlock: Bool[Array, " T"] | None = None
 
 
 def advance(robot: Robot, state: Float[Array, " n"], u: Float[Array, " m"], dt) -> Float[Array, " n"]:
@@ -81,18 +83,19 @@ def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
         outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
         new_status = jnp.where(running, outcome, status)
         steps = jnp.where(running, k + 1, steps)
-        rec = (new_state, cars_next, u, info.h, info.active, info.feasible, clear, running)
+        rec = (new_state, cars_next, u, info.h, info.active, info.feasible, clear, running,
+               jnp.asarray(info.deadlock, bool) & running)
         return (new_state, new_status, steps), rec
 
     init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
     (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
-    pos, cars, u, h, active, feas, clear, alive = rec
+    pos, cars, u, h, active, feas, clear, alive, dead = rec
     return Episode(
         agent=jnp.concatenate([scene.start[None], pos]),
         cars=jnp.concatenate([cars0[None], cars]),
         u=u, h=h, active=active, feasible=feas,
         clearance=jnp.concatenate([clearance(scene, robot.position(scene.start), cars0)[None], clear]),
-        alive=alive, status=status, steps=steps)
+        alive=alive, status=status, steps=steps, deadlock=dead)
 
 
 @eqx.filter_jit

@@ -16,6 +16,7 @@ out_dir: outputs/compose/${controller}-s${seed}
 p: 1.0
 c: 1.0
 V_min: 0.6        # safe set V >= V_min^(1/p) (learned composer)
+deadlock: none    # none | tangent: turn the goal input along a binding row that holds the agent from the goal
 clearance: null   # metres from the agent's centre (its radius + a margin): each obstacle primitive's level instead of V_min
 domain_margin: 1.0   # obstacles are trusted to domain_radius - domain_margin
 pullback: 0.6      # the goal state is pulled onto this fraction of its domain
