@@ -181,7 +181,8 @@ def test_unicycle_evaluation_headings_avoid_the_forward_reverse_ties():
 
     def cos(x):
         a, b = (np.asarray(s.policy(jnp.asarray(x))) @ L for s in sols)
-        return float(np.mean(np.sum(a * b, 1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)))
+        norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        return float(np.mean(np.sum(a * b, 1) / np.maximum(norms, 1e-30)))
 
     c_eval, c_rand, c_nodes = cos(X), cos(rand), cos(on_nodes)
     assert c_eval >= 0.96 and abs(c_eval - c_rand) <= 0.02, (c_eval, c_rand)
