@@ -396,6 +396,15 @@ def test_scenario_config_errors():
         S.street_scene(S.StreetCrossing(lane_direction=[1]))
     with pytest.raises(ConfigError, match="car_gap"):
         S.street_scene(S.StreetCrossing(car_gap=4.5))
+    # issue 17's scene checks: a start inside traffic, a goal inside traffic or at the start, a negative size
+    with pytest.raises(ConfigError, match=r"scenario.start \(0, 3.5\) lies in lane 0's band"):
+        S.street_scene(S.StreetCrossing(start=[0.0, 3.5]))
+    with pytest.raises(ConfigError, match="goal square .* overlaps lane 1's band"):
+        S.street_scene(S.StreetCrossing(goal=[0.0, 8.5]))
+    with pytest.raises(ConfigError, match="lies in the goal square"):
+        S.street_scene(S.StreetCrossing(goal=[0.0, 0.5]))
+    with pytest.raises(ConfigError, match=r"car_size\[1\] must be > 0"):
+        S.street_scene(S.StreetCrossing(car_size=[4.0, -2.0]))
 
 
 def test_cli_one_line_errors(tmp_path):

@@ -138,7 +138,22 @@ def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> 
                           f"({w + 2 * jit:g}) so that cars in a lane never overlap")
     dt = check_positive(f"{prefix}dt", cfg.dt)
     check_positive(f"{prefix}u_max", cfg.u_max)
-    check_nonneg(f"{prefix}agent_radius", cfg.agent_radius)
+    r = check_nonneg(f"{prefix}agent_radius", cfg.agent_radius)
+    # Cars sweep their whole lane band (the street wraps), so a start or a goal square that reaches
+    # into a band would be hit, or would be reached only inside traffic.
+    half = 0.5 * hgt
+    sx, sy = (float(v) for v in cfg.start)
+    gx, gy = (float(v) for v in cfg.goal)
+    for i, y in enumerate(lanes):
+        lo, hi = float(y) - half, float(y) + half
+        if lo - r < sy < hi + r:
+            raise ConfigError(f"{prefix}start ({sx:g}, {sy:g}) lies in lane {i}'s band (y in [{lo:g}, {hi:g}], "
+                              f"grown by agent_radius {r:g}): a car would drive through the agent at the start")
+        if lo < gy + 0.5 * gh and gy - 0.5 * gh < hi:
+            raise ConfigError(f"{prefix}goal square (y in [{gy - 0.5 * gh:g}, {gy + 0.5 * gh:g}]) overlaps lane {i}'s "
+                              f"band (y in [{lo:g}, {hi:g}]): the goal would lie inside traffic")
+    if abs(sx - gx) <= 0.5 * gw + r and abs(sy - gy) <= 0.5 * gh + r:
+        raise ConfigError(f"{prefix}start ({sx:g}, {sy:g}) lies in the goal square: nothing to cross")
     if dt * (float(cfg.u_max) + float(cfg.car_speed)) > 0.5 * min(w, hgt):
         raise ConfigError(f"{prefix}dt ({dt:g}) is too coarse: agent and car could pass through "
                           "each other within one step")
