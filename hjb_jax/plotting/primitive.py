@@ -143,6 +143,13 @@ def primitive_figures(prim, out_dir, eval_radius=5.0) -> list[Path]:
     if base is not None:
         b = np.asarray(base)
         ax.plot(b[:, 0], b[:, 1], "k.", ms=2, label="GP base points")
+    lines = _bspline_node_lines(prim.model, R)
+    if lines is not None:  # the B-spline's node lines, through its warp: finer near the element
+        xs, ys = lines
+        for k, v in enumerate(xs):
+            ax.plot([v, v], [-R, R], color="0.6", lw=0.3, label="B-spline node lines" if k == 0 else None)
+        for v in ys:
+            ax.plot([-R, R], [v, v], color="0.6", lw=0.3)
     _draw_element(ax, prim.shape)
     ax.set_aspect("equal")
     ax.legend(loc="upper right", fontsize=7)
@@ -152,3 +159,27 @@ def primitive_figures(prim, out_dir, eval_radius=5.0) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
     return paths
+
+
+def _bspline_node_lines(model, radius: float):
+    """The position nodes of a B-spline model in physical coordinates, ``(x nodes, y nodes)``
+    within ``radius``, or None for another model. The warp maps each axis monotonically; it is
+    inverted by interpolation on a fine sample."""
+    if type(model).__name__ != "BSplineModel":
+        return None
+    lo, h, shape = np.asarray(model.lo, float), np.asarray(model.spacing, float), tuple(model.shape)
+    h = np.broadcast_to(h, lo.shape)
+    t = np.linspace(-radius - 3.0, radius + 3.0, 4001)
+    pts = np.zeros((t.size, lo.size), np.float32)
+    pts[:, 0] = t
+    pts[:, 1] = t
+    warped = t[:, None] * np.ones((1, 2))
+    if getattr(model, "warp", None) is not None:
+        warped = np.asarray(model.warp(jnp.asarray(pts))[0])[:, :2]
+    out = []
+    for k in range(2):
+        nodes = lo[k] + h[k] * np.arange(shape[k])
+        phys = np.interp(nodes, warped[:, k], t)
+        out.append(phys[np.abs(phys) <= radius])
+    return tuple(out)
+
