@@ -133,7 +133,7 @@ def table(m: dict, seconds: dict) -> str:
     if lr:
         res = {r["learner"]: r for r in lr["results"]}
         gp = res.get("gp")
-        names = {"gp": "HJB-GP default", "bspline": "HJB-B-spline (model=bspline, sparse rows)",
+        names = {"gp": "HJB-GP (model=gp, dense)", "bspline": "HJB-B-spline (the default model, sparse rows)",
                  "paper": "HJB-GP paper protocol", "mlp": "HJB-MLP (default trainer)",
                  "ppo": "brax PPO", "sb3": "SB3 PPO"}
 
@@ -158,6 +158,16 @@ def table(m: dict, seconds: dict) -> str:
                     "bspline": "<= 0.2x (5x faster than the GP, issue 14)"}.get(k, "")
             L.append(f"| learner time to quality, {names[k]} vs HJB-GP | "
                      f"{gp['cos_seconds']:.1f} s | {t(r)} | {ratio} | {goal} |")
+        bs = res.get("bspline")
+        for k in ("ppo", "sb3"):  # the PPO baselines against the default learner too (issue 14's bar)
+            r = res.get(k)
+            if r is None or not (bs and bs["cos_reached"]):
+                continue
+            ratio = (f"{r['cos_seconds'] / bs['cos_seconds']:.1f}x" if r["cos_reached"]
+                     else f">{r['cos_seconds'] / bs['cos_seconds']:.1f}x") + " (cos 0.95)"
+            L.append(f"| learner time to quality, {names[k]} vs HJB-B-spline (the default) | "
+                     f"{bs['cos_seconds']:.1f} s | cos 0.95 in {r['cos_seconds']:.1f} s (above) | {ratio} | "
+                     f"{'>= 10x (issue 14)' if k == 'ppo' else ''} |")
     env = _load("env")
     if env:
         L.append(f"| env steps/s: vmapped element env ({env['n_envs']} envs) vs gymnasium "
