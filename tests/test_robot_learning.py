@@ -210,7 +210,7 @@ def test_small_robot_run_meets_its_bar_and_round_trips(tmp_path, robot, over, ba
 
 def test_tiny_unicycle_run_learns_the_heading(tmp_path):
     """CI-sized (the slow suite runs the 100k version above): 25k transitions on a coarse 3-D grid
-    (3,240 weights), against the 3-D grid reference. Measured V rel. RMSE 0.216, cosine 0.662 (at
+    (3,240 weights), against the 3-D grid reference. Measured V rel. RMSE 0.213, cosine 0.657 (at
     this budget no better than the heading-blind 0.088: the end-to-end path is what is checked
     here); the bar is 0.3 and 0.55, and the figures a run writes for a 3-D primitive are drawn."""
     from hjb_jax.cli.train import train_config

@@ -8,7 +8,8 @@
 # against the 3-D grid reference; 2-core CPU): 8 heading nodes, exploration margin 2, 100k
 # transitions gave V rel. RMSE 0.072 (V high by 0.08: the sparse input samples of a 3-D grid);
 # margin 1.2: 0.049; 16 heading nodes, 200k transitions: 0.039; with midpoint rows 0.035, policy
-# cosine 0.875, 70 s wall. A command-line model=... wins.
+# cosine 0.875, 70 s wall (headings on the axes; half a step off them, the evaluation since
+# 2026-12-17: 0.034 / 0.898, 74 s). A command-line model=... wins.
 defaults:
   - override /model: bspline
 
