@@ -127,6 +127,15 @@ def compose_model_rows(c: dict, sync: dict | None) -> list[str]:
     return L
 
 
+def cos_ratio(r: dict, base: dict | None) -> str:
+    """``r``'s time to cosine 0.95 over ``base``'s ("n/a" when the base never reached it; ">" when
+    ``r`` did not, its cap then being a lower bound)."""
+    if not (base and base["cos_reached"]):
+        return "n/a"
+    x = r["cos_seconds"] / base["cos_seconds"]
+    return f"{'' if r['cos_reached'] else '>'}{x:.1f}x (cos 0.95)"
+
+
 def table(m: dict, seconds: dict) -> str:
     L = ["| benchmark | hjb_jax | baseline | ratio | goal |", "|---|---|---|---|---|"]
     lr = _load("learners")
@@ -150,10 +159,7 @@ def table(m: dict, seconds: dict) -> str:
                 L.append(f"| learner time to quality, {names[k]} (compile {r['compile_seconds']:.0f} s apart) | "
                          f"{t(r)} | | | |")
                 continue
-            ok = gp and gp["cos_reached"]
-            ratio = ((f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if r["cos_reached"]
-                      else f">{r['cos_seconds'] / gp['cos_seconds']:.1f}x") if ok else "n/a")
-            ratio += " (cos 0.95)"
+            ratio = cos_ratio(r, gp)
             goal = {"ppo": "HJB-GP >= 10x faster", "sb3": "HJB-GP >= 100x faster",
                     "bspline": "<= 0.2x (5x faster than the GP, issue 14)"}.get(k, "")
             L.append(f"| learner time to quality, {names[k]} vs HJB-GP | "
@@ -163,10 +169,8 @@ def table(m: dict, seconds: dict) -> str:
             r = res.get(k)
             if r is None or not (bs and bs["cos_reached"]):
                 continue
-            ratio = (f"{r['cos_seconds'] / bs['cos_seconds']:.1f}x" if r["cos_reached"]
-                     else f">{r['cos_seconds'] / bs['cos_seconds']:.1f}x") + " (cos 0.95)"
             L.append(f"| learner time to quality, {names[k]} vs HJB-B-spline (the default) | "
-                     f"{bs['cos_seconds']:.1f} s | cos 0.95 in {r['cos_seconds']:.1f} s (above) | {ratio} | "
+                     f"{bs['cos_seconds']:.1f} s | cos 0.95 in {r['cos_seconds']:.1f} s (above) | {cos_ratio(r, bs)} | "
                      f"{'>= 10x (issue 14)' if k == 'ppo' else ''} |")
     env = _load("env")
     if env:

@@ -551,3 +551,8 @@ def test_symmetric_head_on_deadlock_is_resolved_by_the_tangent_rule():
     assert gap.min() >= 0.3 - 0.02, gap.min()  # V = sqrt(2q) d >= V_min = 0.3 held (d >= 0.3)
     with pytest.raises(ValueError, match="deadlock must be none or tangent"):
         Cm.make_composer(specs, deadlock="wiggle")
+    # a scene without obstacles has no row to bind: the rule is a no-op (it once failed on an empty argmin)
+    lone = Cm.make_composer(specs[:1], deadlock="tangent")
+    u, info = Cm.compose_step(lone, jnp.zeros(2, jnp.float32), jnp.zeros((0, 2), jnp.float32))
+    np.testing.assert_allclose(np.asarray(u), np.asarray(info.u_goal), atol=1e-6)
+    assert not bool(info.deadlock) and float(u[1]) > 0.9

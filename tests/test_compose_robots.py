@@ -71,7 +71,7 @@ def test_single_integrator_is_the_planar_composer(si):
     def planar(agent):
         x = to_element_frame(agent, pos, th)
         V, us = car.model.value_policy(x)
-        a, b, h = Cm.cbf_row(V, us, car, jnp.ones(3), comp.p, comp.V_min)
+        a, b, h = Cm.cbf_row(V, us, car, jnp.ones(3), comp.p, comp.groups[0].V_min)
         a = rotate(th, a)
         ok = jnp.isfinite(a[:, 0]) & jnp.isfinite(a[:, 1]) & jnp.isfinite(b)
         act = (jnp.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) <= car.domain_radius - comp.domain_margin) & ok

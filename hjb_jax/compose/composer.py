@@ -99,10 +99,9 @@ class Composer(eqx.Module):
         goal_position: (2,) goal position (default for :func:`compose_step`).
         goal_heading: () goal heading.
         goal_velocity: (2,) goal world velocity (None where the relative state does not read it).
-        groups: obstacle groups (one per distinct primitive).
+        groups: obstacle groups (one per distinct primitive), each with its safety level
+            ``V_min`` (``h = V^p - V_min``).
         p: () sharpening exponent, ``0 < p <= 1`` (the paper's ``q``).
-        V_min: () safety level, ``h = V^p - V_min`` (each group keeps its own, ``ObstacleGroup.V_min``:
-            this one unless the composer was made with a clearance in metres).
         u_max: () input bound of Eq. (12).
         domain_margin: () an obstacle is active iff ``|x_j| <= domain_radius - domain_margin``.
         pullback: () fraction of the goal's domain radius onto which the goal state is pulled.
@@ -126,7 +125,6 @@ class Composer(eqx.Module):
     goal_velocity: Float[Array, " 2"] | None
     groups: tuple[ObstacleGroup, ...]
     p: Float[Array, ""]
-    V_min: Float[Array, ""]
     u_max: Float[Array, ""]
     domain_margin: Float[Array, ""]
     pullback: Float[Array, ""]
@@ -137,7 +135,7 @@ class Composer(eqx.Module):
     sign: int = eqx.field(static=True, default=1)
     scaled: bool = eqx.field(static=True, default=False)
     deadlock: str = eqx.field(static=True, default="none")
-    moving: tuple[bool, ...] = eqx.field(static=True, default=())
+    moving: tuple[bool, ...] = eqx.field(static=True, default=())  # one flag per obstacle (make_composer)
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
@@ -287,7 +285,7 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
     unscale = jnp.asarray(jax.vmap(robot.unscale_input, out_axes=1)(eye), f32) if scaled else None
     return Composer(robot=robot, goal=_deployable(g.primitive), goal_position=jnp.asarray(g.position, f32),
                     goal_heading=f32(g.heading), goal_velocity=jnp.asarray(g.velocity, f32) if reads_vel else None,
-                    groups=groups, p=f32(p), V_min=f32(V_min), u_max=f32(u_max), domain_margin=f32(domain_margin),
+                    groups=groups, p=f32(p), u_max=f32(u_max), domain_margin=f32(domain_margin),
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
                     deadlock=deadlock,
@@ -304,8 +302,8 @@ def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain
     element wherever V grows outward along the rays from the element (tested against the exact
     static and moving values). The curve is sampled by moving the points ``b + clearance e``
     (``b`` on the boundary, ``e`` in ``n_directions`` directions) along their normal rays onto
-    distance ``clearance``; a unicycle primitive is read at 16 headings per point (the largest
-    counts). Not jittable.
+    distance ``clearance``; a unicycle primitive is read at the evaluation headings
+    (``reference.choice.evaluation_headings``, the largest counts). Not jittable.
 
     Raises:
         ValueError: ``clearance`` is not finite and > 0; the curve leaves the primitive's trusted
@@ -314,6 +312,7 @@ def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain
             relative velocity, so a distance is no level of it; give ``V_min``).
     """
     from hjb_jax.element.shapes import sdf_of
+    from hjb_jax.reference.choice import evaluation_headings
 
     if not (math.isfinite(clearance) and clearance > 0.0):
         raise ValueError(f"clearance must be > 0 metres (got {clearance})")
@@ -343,8 +342,7 @@ def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain
     x = ring
     if len(periodic) > 2:
         k = len(periodic) - 2
-        th = -np.pi + 2 * np.pi * (np.arange(16) + 0.5) / 16
-        x = np.concatenate([np.c_[ring, np.tile(t, (len(ring), k))] for t in th])
+        x = np.concatenate([np.c_[ring, np.tile(t, (len(ring), k))] for t in evaluation_headings()])
     V = np.asarray(_values(prim.model, jnp.asarray(x, jnp.float32)))
     if not np.all(np.isfinite(V)):
         raise ValueError(f"{name}: the primitive's V is not finite on the clearance curve")
@@ -550,9 +548,8 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
         w_goal, Gw = u_goal, G
     sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
     stuck = jnp.zeros((), bool)
-    if composer.deadlock == "tangent":
-        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool)
-                                   if composer.moving else jnp.zeros(composer.n_obstacles, bool), composer.u_max)
+    if composer.deadlock == "tangent" and composer.n_obstacles > 0:  # no row, no equilibrium to break
+        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool), composer.u_max)
     if composer.scaled:
         sol = sol._replace(u=_mat_vec(composer.unscale, sol.u))
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,

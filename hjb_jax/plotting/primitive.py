@@ -165,7 +165,9 @@ def _bspline_node_lines(model, radius: float):
     """The position nodes of a B-spline model in physical coordinates, ``(x nodes, y nodes)``
     within ``radius``, or None for another model. The warp maps each axis monotonically; it is
     inverted by interpolation on a fine sample."""
-    if type(model).__name__ != "BSplineModel":
+    from hjb_jax.models.bspline import BSplineModel
+
+    if not isinstance(model, BSplineModel):
         return None
     lo, h, shape = np.asarray(model.lo, float), np.asarray(model.spacing, float), tuple(model.shape)
     h = np.broadcast_to(h, lo.shape)

@@ -37,6 +37,17 @@ class Reference(NamedTuple):
         return grid, V, u
 
 
+def evaluation_headings(n: int = N_EXTRA) -> np.ndarray:
+    """``n`` evenly spaced headings, ``-pi + 2 pi (k + 1/2) / n``: half a step off the axes.
+
+    A heading perpendicular to an axis-aligned face is a tie of the forward and the reverse option,
+    where u* is not unique (MATH.md section 8: reversing is allowed) and any reference's policy
+    there is an arbitrary pick. On the headings ``-pi + 2 pi k / 16`` the grid reference at 32 and
+    at 64 heading nodes agreed to a policy cosine of only 0.938 (static 4x2 rectangle); half a step
+    off, 0.982 (random headings: 0.985)."""
+    return -np.pi + 2 * np.pi * (np.arange(n) + 0.5) / n
+
+
 def evaluation_states(shape: Shape, radius: float, spacing: float = 0.1, robot: Robot | None = None,
                       speed_max: float = 1.5) -> Array:
     """The evaluation states of :meth:`Reference.on_grid`, (N, n). Not jittable."""
@@ -46,12 +57,7 @@ def evaluation_states(shape: Shape, radius: float, spacing: float = 0.1, robot: 
     extra = robot.periodic[2:]
     k = np.arange(N_EXTRA)
     if all(extra):
-        # Half a step off the axes: a heading perpendicular to an axis-aligned face is a tie of the
-        # forward and the reverse option, where u* is not unique (MATH.md section 8: reversing is
-        # allowed) and any reference's policy there is an arbitrary pick. On the headings -pi +
-        # 2 pi k / 16 the grid reference at 32 and at 64 heading nodes agreed to a policy cosine of
-        # only 0.938 (static 4x2 rectangle); half a step off, 0.982 (random headings: 0.985).
-        rest = np.stack([-np.pi + 2 * np.pi * (k + 0.5) / N_EXTRA] * len(extra), -1)
+        rest = np.stack([evaluation_headings()] * len(extra), -1)
     elif len(extra) == 2 and not any(extra):  # a relative velocity: a sunflower spiral in the ball
         r = speed_max * np.sqrt((k + 0.5) / N_EXTRA)
         a = k * np.pi * (3 - np.sqrt(5))
