@@ -108,7 +108,7 @@ def test_help_from_an_empty_directory(installed):
         assert g in groups, groups
     assert "scenario" not in train and "trainer_model" not in train
     compose = installed.run("hjb-compose", "--help").stdout
-    assert "scenario: dense_traffic, street_crossing" in compose
+    assert "scenario: clutter, crowd, dense_traffic, doorway, street_crossing" in compose
     for word in ("trainer", "element", "model"):
         assert word not in compose
     assert "usage: hjb-library" in installed.run("hjb-library", "--help").stdout

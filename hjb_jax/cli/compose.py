@@ -25,11 +25,13 @@ from hjb_jax.cli import COMPOSE_CONF_DIR, run_cli, run_hydra
 
 
 def _task(cfg_dict):
-    from hjb_jax.config.compose import ComposeConfig
+    from hjb_jax.config.compose import ComposeConfig, scenario_from_dict
     from hjb_jax.config.schema import from_dict
     from hjb_jax.runs.compose import run_compose
 
-    cfg = from_dict(ComposeConfig, cfg_dict)
+    rest = {k: v for k, v in cfg_dict.items() if k != "scenario"}
+    cfg = from_dict(ComposeConfig, rest)
+    cfg.scenario = scenario_from_dict(cfg_dict.get("scenario"))
     m = run_compose(cfg, resolved=cfg_dict)
     keys = ("robot", "episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
             "mean_steps_to_goal", "cbf_violation_rate", "infeasible_rate", "solve_us_median",
@@ -41,10 +43,15 @@ def _task(cfg_dict):
 
 def _register():
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
     from hjb_jax.config.compose import ComposeConfig
 
-    ConfigStore.instance().store(name="compose_schema", node=ComposeConfig)
+    # The scenario is one of several dataclasses (its ``kind`` picks which, in _task): an untyped
+    # node here, filled by the scenario group's yaml; struct mode still refuses unknown keys.
+    node = OmegaConf.structured(ComposeConfig)
+    node.scenario = None
+    ConfigStore.instance().store(name="compose_schema", node=node)
 
 
 def main():

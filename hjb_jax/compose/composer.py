@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from hjb_jax.compose.family import SpeedFamily
 from hjb_jax.compose.frames import pull_back
 from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.robots import Robot, robot_to_dict
@@ -63,8 +64,10 @@ __all__ = ["ComposeInfo", "Composer", "ObstacleGroup", "cbf_row", "compose_step"
            "make_composer", "relative_states"]
 
 
-def _deployable(prim: Primitive) -> Primitive:
+def _deployable(prim: Primitive | SpeedFamily) -> Primitive | SpeedFamily:
     """``prim`` with its model in the form fastest to evaluate every step (``ValueModel.prepared``)."""
+    if isinstance(prim, SpeedFamily):
+        return prim.prepared()
     return eqx.tree_at(lambda t: t.model, prim, prim.model.prepared())
 
 
@@ -72,7 +75,8 @@ class ObstacleGroup(eqx.Module):
     """Obstacles that share one primitive: one model, stacked poses (evaluated batched).
 
     Attributes:
-        primitive: the shared primitive.
+        primitive: the shared primitive, or a :class:`hjb_jax.compose.family.SpeedFamily` (one
+            element shape at a range of speeds).
         heading: (n,) headings ``theta_j``.
         velocity: (n, 2) world velocities ``v_j``, or None for a robot whose relative state does
             not read them (the single integrator, the unicycle: one argument fewer per call).
@@ -80,14 +84,16 @@ class ObstacleGroup(eqx.Module):
         V_min: () this group's safety level (the composer's ``V_min``, or the level that
             :func:`clearance_level` gives the clearance in metres).
         index: static positions of these obstacles in ``element_positions``.
+        speed: (n,) each element's speed along its heading (a speed family's group), else None.
     """
 
-    primitive: Primitive
+    primitive: Primitive | SpeedFamily
     heading: Float[Array, " n"]
     velocity: Float[Array, "n 2"] | None
     c: Float[Array, " n"]
     V_min: Float[Array, ""]
     index: tuple[int, ...] = eqx.field(static=True)
+    speed: Float[Array, " n"] | None = None
 
 
 class Composer(eqx.Module):
@@ -141,6 +147,30 @@ class Composer(eqx.Module):
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
         """:func:`compose_step` as a method (the controller interface of ``scenarios``)."""
         return compose_step(self, agent_state, element_positions)
+
+    def with_motion(self, headings: Float[ArrayLike, " J"], velocities: Float[ArrayLike, "J 2"]) -> Composer:
+        """This composer for a scene whose obstacles have these headings (J,) and world
+        velocities (J, 2), in ``element_positions`` order (jittable and vmappable: a scene that
+        draws its elements' motion per seed calls it inside the rollout).
+
+        Each group gets its headings; a group whose relative state reads velocities gets them;
+        a speed family's group gets each element's speed along its heading. Nothing is checked
+        here (the scene draws motions its primitives serve: :func:`hjb_jax.scenarios.field`
+        checks its ranges where it is built); a fixed-speed primitive's velocity must be its
+        trained one turned by the heading, as :class:`ElementSpec` checks."""
+        th = jnp.asarray(headings, jnp.float32).reshape(self.n_obstacles)
+        vel = jnp.asarray(velocities, jnp.float32).reshape(self.n_obstacles, 2)
+        groups = []
+        for g in self.groups:
+            h = _take_rows(th, g.index)
+            v = _take_rows(vel, g.index)
+            new = eqx.tree_at(lambda t: t.heading, g, h)
+            if g.velocity is not None:
+                new = eqx.tree_at(lambda t: t.velocity, new, v)
+            if g.speed is not None:
+                new = eqx.tree_at(lambda t: t.speed, new, v[:, 0] * jnp.cos(h) + v[:, 1] * jnp.sin(h))
+            groups.append(new)
+        return eqx.tree_at(lambda t: t.groups, self, tuple(groups))
 
     @property
     def headings(self) -> Float[Array, " J"]:
@@ -272,12 +302,18 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
               clearance_level(obstacles[idx[0]].primitive, clearance, p=p, domain_margin=domain_margin,
                               name=obstacles[idx[0]].name or f"obstacle {idx[0]}")
               for k, idx in by_prim.items()}
+
+    def speeds(idx):
+        if not isinstance(obstacles[idx[0]].primitive, SpeedFamily):
+            return None
+        return jnp.asarray([obstacles[j].speed for j in idx], f32)
+
     groups = tuple(
         ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
                       heading=jnp.asarray([obstacles[j].heading for j in idx], f32),
                       velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2)
                       if reads_vel else None,
-                      c=jnp.asarray(cs[idx], f32), V_min=f32(levels[k]), index=tuple(idx))
+                      c=jnp.asarray(cs[idx], f32), V_min=f32(levels[k]), index=tuple(idx), speed=speeds(idx))
         for k, idx in by_prim.items())
     scaled = type(robot).R is not Robot.R
     eye = jnp.eye(int(robot.input_dim), dtype=f32)
@@ -289,7 +325,8 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
                     deadlock=deadlock,
-                    moving=tuple(bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
+                    moving=tuple(isinstance(e.primitive, SpeedFamily) or
+                                 bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
 
 
 def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain_margin: float = 1.0,
@@ -316,6 +353,20 @@ def clearance_level(prim: Primitive, clearance: float, *, p: float = 1.0, domain
 
     if not (math.isfinite(clearance) and clearance > 0.0):
         raise ValueError(f"clearance must be > 0 metres (got {clearance})")
+    if isinstance(prim, SpeedFamily):
+        # The interpolated V is a convex combination of the members', so the largest member level
+        # bounds its level on the curve; an exact family is read at speeds across its range.
+        if prim.exact:
+            from hjb_jax.primitive.exact import exact_primitive
+
+            m = prim.members[0].model
+            members = [exact_primitive(m.shape, velocity=(float(v), 0.0), q=float(m.q), method="exact_moving",
+                                       domain_radius=float(prim.domain_radius), u_max=float(prim.u_max))
+                       for v in np.linspace(*prim.speed_range, 6)]
+        else:
+            members = list(prim.members)
+        return max(clearance_level(mm, clearance, p=p, domain_margin=domain_margin, name=name,
+                                   n_boundary=n_boundary, n_directions=n_directions) for mm in members)
     robot = prim.robot
     periodic = tuple(robot.periodic)
     if not all(periodic[2:]):
@@ -465,7 +516,7 @@ def _group_rows(composer: Composer, agent_state, pos):
         prim = grp.primitive
         vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
         x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, vel)  # (n, d)
-        V, us = prim.model.value_policy(x)
+        V, us = prim.value_policy(x, grp.speed) if grp.speed is not None else prim.model.value_policy(x)
         a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                               composer.sign)
         a = from_element_frame(robot, a_loc, grp.heading)

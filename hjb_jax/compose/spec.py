@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax.checks import check_pair
+from hjb_jax.compose.family import SpeedFamily
 from hjb_jax.element.robots import SingleIntegrator
 from hjb_jax.models.base import ValueModel
 from hjb_jax.primitive.core import Primitive
@@ -35,7 +36,10 @@ class ElementSpec:
     """One element of a scene; validated on construction (plain Python, not a pytree).
 
     Attributes:
-        primitive: the trained element (its frame, motion, cost and domain).
+        primitive: the trained element (its frame, motion, cost and domain), or a
+            :class:`hjb_jax.compose.family.SpeedFamily` (one shape at a range of speeds: the
+            element's velocity, seen in its frame, must be ``(s, 0)`` with ``s`` in the family's
+            trained range).
         position: (2,) world position ``p_j`` (initial position, for moving elements).
         heading: ``theta_j`` in radians: the primitive's frame in the world.
         velocity: (2,) constant world-frame velocity. It must equal
@@ -48,6 +52,7 @@ class ElementSpec:
         c: optional CBF rate of this obstacle (overrides the composer's ``c``).
         name: label used in error messages.
         tol: velocity tolerance, absolute plus relative to the speed.
+        speed: set on construction for a speed family: the element's speed along its heading.
     """
 
     primitive: Primitive
@@ -58,11 +63,15 @@ class ElementSpec:
     c: float | None = None
     name: str = ""
     tol: float = 1e-3
+    speed: float | None = field(default=None, init=False)
 
     def __post_init__(self):
         label = self.name or self.role
         if self.role not in ("goal", "obstacle"):
             raise ValueError(f"element '{label}': role must be 'goal' or 'obstacle' (got {self.role!r})")
+        if isinstance(self.primitive, SpeedFamily):
+            self._check_family(label)
+            return
         for f in ("velocity", "value", "policy", "domain_radius", "cost", "discount"):
             if not hasattr(self.primitive, f):
                 raise ValueError(f"element '{label}': primitive must be a hjb_jax Primitive "
@@ -100,3 +109,24 @@ class ElementSpec:
                 f"element '{label}': world velocity {vel.tolist()} seen in the element frame "
                 f"(heading {th:g} rad) is {(np.round(local, 6) + 0.0).tolist()}, but its primitive was "
                 f"trained moving at {trained.tolist()}{hint}")
+
+    def _check_family(self, label: str) -> None:
+        if self.role != "obstacle":
+            raise ValueError(f"element '{label}': a speed family is an obstacle (got role {self.role!r})")
+        pos = np.asarray(check_pair(f"element '{label}': position", self.position))
+        vel = np.asarray(check_pair(f"element '{label}': velocity", self.velocity))
+        th = float(self.heading)
+        if not math.isfinite(th):
+            raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
+        if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
+            raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
+        c, s = math.cos(th), math.sin(th)
+        along, across = c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]
+        if abs(across) > self.tol * (1.0 + abs(along)):
+            raise ValueError(f"element '{label}': a speed family's element moves along its heading; velocity "
+                             f"{vel.tolist()} has {across:.4g} across heading {th:g} rad")
+        self.primitive.check_speed(float(along), name=f"element '{label}'")
+        object.__setattr__(self, "position", tuple(pos.tolist()))
+        object.__setattr__(self, "velocity", tuple(vel.tolist()))
+        object.__setattr__(self, "heading", th)
+        object.__setattr__(self, "speed", float(along))

@@ -12,7 +12,7 @@ import numpy as np
 
 from hjb_jax import scenarios as S
 from hjb_jax.checks import ConfigError
-from hjb_jax.config.compose import ComposeConfig, build_robot, validate_compose
+from hjb_jax.config.compose import ComposeConfig, build_robot, scenario_kind, validate_compose
 from hjb_jax.config.schema import to_dict
 from hjb_jax.plotting.scene import scene_animation, scene_snapshot
 
@@ -31,6 +31,8 @@ def build_controller(cfg: ComposeConfig, scene):
     The agent is ``scene.robot``; learned primitives must have been trained for it (a
     ConfigError naming ``robot`` otherwise).
     """
+    if isinstance(scene, S.Field):
+        return _field_controller(cfg, scene)
     if cfg.controller == "oracle":
         from hjb_jax.compose.oracle import make_oracle
 
@@ -91,22 +93,144 @@ def _exact_primitives(cfg: ComposeConfig):
     return goal, car
 
 
+def _reads_velocities(controller) -> bool:
+    """Whether the composer reads element velocities (a speed family, or a velocity relative state)."""
+    return any(g.velocity is not None or g.speed is not None for g in getattr(controller, "groups", ()))
+
+
+def build_scene(cfg: ComposeConfig):
+    """The world pytree of ``cfg.scenario`` (a street :class:`Scene` or a :class:`Field`)."""
+    robot = build_robot(cfg)
+    if scenario_kind(cfg) == "street":
+        return S.street_scene(cfg.scenario, robot)
+    return S.field_scene(cfg.scenario, robot)
+
+
+def _same_shape(a, b) -> bool:
+    from hjb_jax.element.geometry import shape_to_dict
+
+    da, db = shape_to_dict(a), shape_to_dict(b)
+    if da.get("kind") != db.get("kind") or set(da) != set(db):
+        return False
+    return all(np.allclose(np.asarray(da[k], float), np.asarray(db[k], float), atol=1e-4)
+               for k in da if k != "kind")
+
+
+def _describe(shape) -> str:
+    from hjb_jax.element.geometry import shape_to_dict
+
+    d = shape_to_dict(shape)
+    return ", ".join(f"{k}={np.round(np.asarray(v, float), 4).tolist()}" if k != "kind" else v for k, v in d.items())
+
+
+def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
+    """The goal primitive and one obstacle primitive (or speed family) per element class."""
+    from hjb_jax.compose.family import exact_family, speed_family
+    from hjb_jax.primitive.core import load_primitive
+    from hjb_jax.primitive.exact import exact_primitive
+
+    sc = cfg.scenario
+    u_max = float(sc.u_max)
+    if cfg.controller == "exact":
+        goal = exact_primitive(scene.goal_shape, q=cfg.exact_q, kind="goal", u_max=u_max)
+        per = [exact_family(shape, sc.speed_range, cfg.exact_q, u_max=u_max) if mov else
+               exact_primitive(shape, q=cfg.exact_q, kind="obstacle", u_max=u_max)
+               for shape, mov in zip(scene.shapes, scene.moving)]
+        return goal, per
+
+    def resolve(name):
+        if not cfg.library:
+            return name
+        from hjb_jax.primitive.library import LibraryError
+        from hjb_jax.primitive.library import resolve as lib_resolve
+
+        try:
+            return lib_resolve(cfg.library, name)
+        except LibraryError as e:
+            raise ConfigError(str(e)) from None
+
+    goal = load_primitive(resolve(cfg.goal))
+    if not _same_shape(goal.shape, scene.goal_shape):
+        raise ConfigError(f"goal: the primitive's element is ({_describe(goal.shape)}), but the scene's goal "
+                          f"square is ({_describe(scene.goal_shape)}): the agent would stop at the wrong "
+                          "boundary; train a goal of that size, or set scenario.goal_size to the primitive's")
+    per = []
+    for k, (shape, name) in enumerate(zip(scene.shapes, scene.class_names)):
+        if name == "person":
+            members = [load_primitive(resolve(str(d))) for d in cfg.people]
+            try:
+                prim = speed_family(members, name="people")
+                lo, hi = (float(v) for v in sc.speed_range)
+                prim.check_speed(lo, name="scenario.speed_range[0]")
+                prim.check_speed(hi, name="scenario.speed_range[1]")
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+            key = "people"
+        elif name == "wall":
+            prim, key = load_primitive(resolve(cfg.wall)), "wall"
+        else:
+            i = int(name.split()[1])
+            prim, key = load_primitive(resolve(str(cfg.obstacles[i]))), f"obstacles[{i}]"
+        if not _same_shape(prim.shape, shape):
+            raise ConfigError(f"{key}: the primitive's element is ({_describe(prim.shape)}), but the scene's "
+                              f"{name} is ({_describe(shape)}): train a primitive of that shape, or set the "
+                              "scenario's size to the primitive's")
+        per.append(prim)
+    return goal, per
+
+
+def _field_controller(cfg: ComposeConfig, scene):
+    """The composer on a field scene's primitives. Element poses come from seed 0's world (the
+    checks need one); each episode turns it to its own (:func:`hjb_jax.scenarios.oriented`)."""
+    from hjb_jax.compose.composer import make_composer
+    from hjb_jax.compose.spec import ElementSpec
+
+    goal, per = _field_primitives(cfg, scene)
+    if cfg.controller == "learned":
+        _check_robot(scene.robot, {"goal": goal, **{n: p for n, p in zip(scene.class_names, per)}})
+    world = S.initial_world(scene, jax.random.PRNGKey(0))
+    P, H, V = (np.asarray(a) for a in world)
+    owner = {j: k for k, idx in enumerate(scene.classes) for j in idx}
+    try:
+        specs = [ElementSpec(goal, position=np.asarray(scene.goal_position), role="goal", name="goal")]
+        for j in range(scene.n_cars):
+            k = owner[j]
+            specs.append(ElementSpec(per[k], position=P[j], heading=float(H[j]), velocity=V[j], role="obstacle",
+                                     name=f"{scene.class_names[k]} {j}"))
+        return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
+                             domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
+                             deadlock=cfg.deadlock)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
 def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     """Roll out ``cfg.episodes`` seeds, write metrics.json, figures and a GIF; return metrics."""
     t_start = time.perf_counter()
     validate_compose(cfg)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scene = S.street_scene(cfg.scenario, build_robot(cfg))
+    scene = build_scene(cfg)
     controller = build_controller(cfg, scene)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.episodes)
+    noise = S.Noise(position=float(cfg.noise.position), velocity=float(cfg.noise.velocity),
+                    actuation=float(cfg.noise.actuation))
+    if noise.velocity and not _reads_velocities(controller):
+        raise ConfigError(f"noise.velocity={noise.velocity:g}: this controller reads no element velocity "
+                          "(only a speed family's speeds and the double integrator's relative state do), "
+                          "so the noise would change nothing; leave it 0")
     t0 = time.perf_counter()
-    ep = jax.block_until_ready(S.rollout_batch(scene, controller, keys))
+    ep = jax.block_until_ready(S.rollout_batch(scene, controller, keys, noise))
     rollout_s = time.perf_counter() - t0
     metrics = S.episode_metrics(ep, np.asarray(controller.c), float(scene.dt), cfg.cbf_tol)
-    timing = S.time_step_us(controller, scene.start, ep.cars[0, 0], n=cfg.timing_calls)
+    heads0, ctrl0 = None, controller  # episode 0's element headings and the controller turned to them
+    if isinstance(scene, S.Field):
+        world0 = S.initial_world(scene, keys[0])
+        heads0, ctrl0 = np.asarray(world0.headings), S.oriented(controller, world0)
+    timing = S.time_step_us(ctrl0, scene.start, ep.cars[0, 0], n=cfg.timing_calls)
     metrics.update({
-        "solve_us_median": timing["p50"], "solve_us_p99": timing["p99"],
+        "solve_us_median": timing["p50"], "solve_us_p99": timing["p99"], "scenario": scenario_kind(cfg),
+        "noise": {"position": noise.position, "velocity": noise.velocity, "actuation": noise.actuation},
         "n_obstacles": int(scene.n_cars), "controller": cfg.controller, "robot": scene.robot.name,
         "seed": int(cfg.seed),
         "rollout_seconds": rollout_s, "device": str(jax.devices()[0]),
@@ -130,11 +254,12 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
         if cfg.figures:
             for k in sorted({*(s for s in SNAPSHOT_STEPS if s <= last), last}):
                 f = out / f"snapshot_{k:03d}.png"
-                scene_snapshot(f, scene, cfg.scenario, e0, k, controller,
-                         title=f"{name}: step {k} (t = {k * float(scene.dt):.1f} s)")
+                scene_snapshot(f, scene, cfg.scenario, e0, k, ctrl0,
+                               title=f"{name}: step {k} (t = {k * float(scene.dt):.1f} s)", headings=heads0)
                 files.append(f.name)
         if cfg.gif:
-            scene_animation(out / "episode.gif", scene, cfg.scenario, e0, last, cfg.gif_stride, title=name)
+            scene_animation(out / "episode.gif", scene, cfg.scenario, e0, last, cfg.gif_stride, title=name,
+                            headings=heads0)
             files.append("episode.gif")
     metrics["wall_seconds"] = time.perf_counter() - t_start
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

@@ -10,9 +10,30 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from hjb_jax.element.robots import Robot, SingleIntegrator
+from hjb_jax.scenarios.field import Field, World, field_clearance, initial_world
 from hjb_jax.scenarios.street import COLLISION, RUNNING, SUCCESS, Scene, car_positions, clearance, initial_cars
 
-__all__ = ["Episode", "advance", "rollout", "rollout_batch"]
+__all__ = ["Episode", "Noise", "advance", "oriented", "rollout", "rollout_batch"]
+
+
+class Noise(eqx.Module):
+    """Sensing and actuation noise of a closed loop (issue 17, item 4); all zero: none is drawn.
+
+    Attributes (static floats, standard deviations of independent Gaussians, redrawn every step):
+        position: metres, added to each observed element position (the controller's input only;
+            collisions are scored on the true positions).
+        velocity: m/s, added to each observed element velocity (where the controller reads
+            velocities: a speed family's speeds, the double integrator's relative state).
+        actuation: input units, added to the input the agent applies (not to the one reported).
+    """
+
+    position: float = eqx.field(static=True, default=0.0)
+    velocity: float = eqx.field(static=True, default=0.0)
+    actuation: float = eqx.field(static=True, default=0.0)
+
+    @property
+    def any(self) -> bool:
+        return bool(self.position or self.velocity or self.actuation)
 
 
 class Episode(NamedTuple):
@@ -22,7 +43,7 @@ class Episode(NamedTuple):
         agent: (T+1, n) agent world states (``scene.robot.state_dim``: positions for the single
             integrator, ``(x, y, theta)`` for the unicycle, ``(x, y, vx, vy)`` for the double
             integrator; frozen after termination).
-        cars: (T+1, J, 2) true car positions.
+        cars: (T+1, J, 2) true element positions (the street's cars, or a field scene's elements).
         u: (T, m) inputs in the robot's input (0 after termination).
         h: (T, J) the controller's own safety values ``h_j`` at step k.
         active: (T, J) the controller's active obstacles at step k.
@@ -56,29 +77,41 @@ def advance(robot: Robot, state: Float[Array, " n"], u: Float[Array, " m"], dt) 
     return robot.world_integrate(state, u, dt)
 
 
-def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
-    """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
+def _simulate(scene, controller, cars0, world_at, clearance_at, noise: Noise | None = None, key=None,
+              world: World | None = None) -> Episode:
+    """The closed loop shared by every scene: ``lax.scan`` over ``scene.horizon`` steps.
 
-    The controller sees the agent's world state and the cars' current positions only.
-    The agent moves by its robot's true world dynamics (:func:`advance`, zero-order hold);
-    a collision or reaching the goal square (agent centre inside) ends the episode, a
-    collision taking precedence when both happen in the same step.
-    """
-    cars0 = initial_cars(scene, key)
+    ``cars0`` (J, 2) are the elements' positions at t = 0, ``world_at(t)`` their true positions
+    (J, 2) at time ``t`` and
+    ``clearance_at(agent_pos, positions)`` the agent's gap to the nearest element. With ``noise``
+    (and ``key``), each step's observation and applied input are perturbed (:class:`Noise`);
+    ``world`` gives the velocities that velocity noise perturbs."""
     dt = scene.dt
     robot = scene.robot
+    noisy = noise is not None and noise.any
 
     def body(carry, k):
         state, status, steps = carry
         t = k.astype(jnp.float32) * dt
-        cars = car_positions(scene, cars0, t)
-        u, info = controller.step(state, cars)
+        cars = world_at(t)
+        ctrl, seen = controller, cars
+        if noisy:
+            kp, kv, ka = jax.random.split(jax.random.fold_in(key, k), 3)
+            if noise.position:
+                seen = cars + noise.position * jax.random.normal(kp, cars.shape)
+            if noise.velocity:
+                vel = world.velocities + noise.velocity * jax.random.normal(kv, world.velocities.shape)
+                ctrl = controller.with_motion(world.headings, vel)
+        u, info = ctrl.step(state, seen)
         running = status == RUNNING
         u = jnp.where(running, u, 0.0)
-        new_state = jnp.where(running, advance(robot, state, u, dt), state)
+        applied = u
+        if noisy and noise.actuation:
+            applied = u + noise.actuation * jax.random.normal(ka, u.shape)
+        new_state = jnp.where(running, advance(robot, state, applied, dt), state)
         new_pos = robot.position(new_state)
-        cars_next = car_positions(scene, cars0, t + dt)
-        clear = clearance(scene, new_pos, cars_next)
+        cars_next = world_at(t + dt)
+        clear = clearance_at(new_pos, cars_next)
         reached = scene.goal_shape.sdf(new_pos - scene.goal_position) <= 0.0
         outcome = jnp.where(clear <= 0.0, COLLISION, jnp.where(reached, SUCCESS, RUNNING))
         new_status = jnp.where(running, outcome, status)
@@ -94,14 +127,49 @@ def rollout(scene: Scene, controller, key: PRNGKeyArray) -> Episode:
         agent=jnp.concatenate([scene.start[None], pos]),
         cars=jnp.concatenate([cars0[None], cars]),
         u=u, h=h, active=active, feasible=feas,
-        clearance=jnp.concatenate([clearance(scene, robot.position(scene.start), cars0)[None], clear]),
+        clearance=jnp.concatenate([clearance_at(robot.position(scene.start), cars0)[None], clear]),
         alive=alive, status=status, steps=steps, deadlock=dead)
 
 
+def oriented(controller, world: World):
+    """The controller for one seed's element motions (:meth:`Composer.with_motion`); a controller
+    without that method (one that reads no headings) is returned as it is."""
+    with_motion = getattr(controller, "with_motion", None)
+    return controller if with_motion is None else with_motion(world.headings, world.velocities)
+
+
+def rollout(scene: Scene | Field, controller, key: PRNGKeyArray, noise: Noise | None = None) -> Episode:
+    """One episode: ``lax.scan`` over ``scene.horizon`` steps. Pure; jit/vmap it.
+
+    The controller sees the agent's world state and the elements' current positions only.
+    The agent moves by its robot's true world dynamics (:func:`advance`, zero-order hold);
+    a collision or reaching the goal square (agent centre inside) ends the episode, a
+    collision taking precedence when both happen in the same step.
+
+    A street :class:`Scene` draws the cars' phases per seed (they wrap around the street); a
+    :class:`hjb_jax.scenarios.field.Field` draws each element's start, heading and velocity per
+    seed (:func:`initial_world`), and the controller is turned to those headings first
+    (:func:`oriented`); its elements then move in straight lines.
+
+    ``noise`` (:class:`Noise`) perturbs what the controller sees and what the agent applies,
+    from a key folded out of ``key`` (the scene's draw is the same with and without noise).
+    """
+    nkey = jax.random.fold_in(key, 0x5EED)
+    if isinstance(scene, Field):
+        world = initial_world(scene, key)
+        return _simulate(scene, oriented(controller, world), world.positions,
+                         lambda t: world.positions + t * world.velocities,
+                         lambda p, e: field_clearance(scene, p, e, world.headings), noise, nkey, world)
+    cars0 = initial_cars(scene, key)
+    world = World(cars0, scene.headings, scene.velocities)
+    return _simulate(scene, controller, cars0, lambda t: car_positions(scene, cars0, t),
+                     lambda p, e: clearance(scene, p, e), noise, nkey, world)
+
+
 @eqx.filter_jit
-def rollout_batch(scene: Scene, controller, keys: PRNGKeyArray) -> Episode:
+def rollout_batch(scene: Scene | Field, controller, keys: PRNGKeyArray, noise: Noise | None = None) -> Episode:
     """:func:`rollout` vmapped over a batch of keys (one per seed); jitted."""
-    return jax.vmap(lambda k: rollout(scene, controller, k))(keys)
+    return jax.vmap(lambda k: rollout(scene, controller, k, noise))(keys)
 
 
 # ----------------------------------------------------------------------------- metrics

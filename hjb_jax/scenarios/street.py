@@ -55,6 +55,8 @@ class StreetCrossing:
     """Street crossing with two-way traffic (all lengths in metres, times in seconds).
 
     Attributes:
+        kind: ``street`` (``hjb-compose``'s scenario kinds: this one and those of
+            :mod:`hjb_jax.scenarios.field`).
         lane_y: lane centre lines (y), one per lane.
         lane_direction: +1 (cars drive towards +x) or -1, one per lane.
         car_speed: car speed.
@@ -75,6 +77,7 @@ class StreetCrossing:
         agent_radius: the agent is a disc; it collides when ``car.sdf <= agent_radius``.
     """
 
+    kind: str = "street"
     lane_y: list = field(default_factory=lambda: [3.0, 7.0])
     lane_direction: list = field(default_factory=lambda: [1, -1])
     car_speed: float = 0.8
@@ -94,6 +97,8 @@ class StreetCrossing:
 
 def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> StreetCrossing:
     """Range checks; raises ``ConfigError`` with one line naming the field."""
+    if cfg.kind != "street":
+        raise ConfigError(f"{prefix}kind must be street for a StreetCrossing (got {cfg.kind!r})")
     lanes = list(cfg.lane_y) if cfg.lane_y is not None else []
     dirs = list(cfg.lane_direction) if cfg.lane_direction is not None else []
     if len(lanes) == 0:

@@ -4,6 +4,7 @@
 # Typed by hjb_jax.scenarios.street.StreetCrossing like street_crossing.yaml: any number of
 # lanes and directions (lane_y, lane_direction), any gap above car_size[0] + 2 car_jitter.
 #   hjb-compose scenario=dense_traffic 'scenario.lane_y=[3,7,11]' 'scenario.lane_direction=[1,-1,1]' scenario.goal=[0,14]
+kind: street
 lane_y: [3.0, 7.0]
 lane_direction: [1, -1]
 car_speed: 0.8

@@ -2,6 +2,7 @@
 # hjb_jax.scenarios.street.StreetCrossing. Lanes at y = 3 (cars towards +x) and y = 7
 # (towards -x) cover y in [2, 4] and [6, 8]; the agent starts at (0, 0) and the
 # 2x2 goal square sits at (0, 10). The street wraps at cars_per_lane * car_gap.
+kind: street
 lane_y: [3.0, 7.0]
 lane_direction: [1, -1]
 car_speed: 0.8
