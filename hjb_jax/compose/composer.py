@@ -122,6 +122,8 @@ class Composer(eqx.Module):
         deadlock: static ``none`` or ``tangent`` (:func:`_tangent_goal`).
         moving: static, per obstacle (``element_positions`` order): its primitive was trained
             on a moving element.
+        positional: static; the robot's input is a world-frame planar vector (its element-frame
+            map is the rotation: the integrators), so positions can steer the deadlock rule.
     """
 
     robot: Robot
@@ -142,6 +144,7 @@ class Composer(eqx.Module):
     scaled: bool = eqx.field(static=True, default=False)
     deadlock: str = eqx.field(static=True, default="none")
     moving: tuple[bool, ...] = eqx.field(static=True, default=())  # one flag per obstacle (make_composer)
+    positional: bool = eqx.field(static=True, default=False)  # the input is a world-frame planar vector
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
@@ -316,6 +319,9 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                       c=jnp.asarray(cs[idx], f32), V_min=f32(levels[k]), index=tuple(idx), speed=speeds(idx))
         for k, idx in by_prim.items())
     scaled = type(robot).R is not Robot.R
+    th = 0.7
+    ex = np.asarray(robot.input_from_element_frame(jnp.asarray([1.0, 0.0], jnp.float32), jnp.float32(th)))
+    positional = bool(np.allclose(ex, [math.cos(th), math.sin(th)], atol=1e-5))
     eye = jnp.eye(int(robot.input_dim), dtype=f32)
     scale = jnp.asarray(jax.vmap(robot.scale_input, out_axes=1)(eye), f32) if scaled else None  # columns: images of e_i
     unscale = jnp.asarray(jax.vmap(robot.unscale_input, out_axes=1)(eye), f32) if scaled else None
@@ -324,7 +330,7 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     groups=groups, p=f32(p), u_max=f32(u_max), domain_margin=f32(domain_margin),
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
-                    deadlock=deadlock,
+                    deadlock=deadlock, positional=positional,
                     moving=tuple(isinstance(e.primitive, SpeedFamily) or
                                  bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
 
@@ -600,7 +606,13 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
     stuck = jnp.zeros((), bool)
     if composer.deadlock == "tangent" and composer.n_obstacles > 0:  # no row, no equilibrium to break
-        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool), composer.u_max)
+        away = None
+        if composer.positional:  # unit vectors from each element to the agent, in the (scaled) input
+            r = robot.position(agent_state)[None] - pos
+            r = r / jnp.maximum(jnp.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2), 1e-12)[:, None]
+            away = _mat_vec(composer.scale, r) if composer.scaled else r
+        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool), composer.u_max,
+                                   away=away)
     if composer.scaled:
         sol = sol._replace(u=_mat_vec(composer.unscale, sol.u))
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,
@@ -613,7 +625,8 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     return sol.u, info
 
 
-def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 0.1, slack_tol: float = 1e-3):
+def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 0.1, slack_tol: float = 1e-3,
+                  away=None):
     """The deadlock rule ``deadlock=tangent`` (issue 17, MATH.md section 11), in the scaled input.
 
     CLF-CBF QPs have equilibria on the safe set's boundary where a binding row cancels the goal
@@ -628,6 +641,13 @@ def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 
     counter-clockwise, so a symmetric head-on case does not stall), and the QP is solved again;
     its solution is kept where it is feasible. Stateless, so jittable and vmappable.
 
+    Against a *static* element, the side also leans toward the element's nearer end: ``away``
+    (J, 2), the unit vector from each element's centre to the agent (in the input, for robots
+    whose input is a world-frame planar vector), is added to ``w_g``'s direction before the side is
+    read. Where ``u_g`` is normal to a flat face (an agent under a wall, the goal straight above)
+    ``w_g`` alone is a tie, and its sign flips with learning noise, so the agent slid away from
+    the door as often as toward it; the nearer end is the shorter way around a convex element.
+
     Returns ``(solution, fired)``."""
     w = sol.u
     ng = jnp.sqrt(w_goal[0] * w_goal[0] + w_goal[1] * w_goal[1])
@@ -640,7 +660,9 @@ def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 
     fired = binds & sol.feasible & (ng > 1e-3) & (speed < limit)
     a = G[j] / jnp.maximum(jnp.sqrt(G[j, 0] ** 2 + G[j, 1] ** 2), 1e-12)
     t = jnp.stack([-a[1], a[0]])  # counter-clockwise of the row's outward normal
-    side = t[0] * w_goal[0] + t[1] * w_goal[1]
+    side = (t[0] * w_goal[0] + t[1] * w_goal[1]) / jnp.maximum(ng, 1e-12)
+    if away is not None:
+        side = side + jnp.where(moving[j], 0.0, t[0] * away[j, 0] + t[1] * away[j, 1])
     t = jnp.where(side < 0, -t, t)
     alt = qcqp.solve(jnp.minimum(ng, u_max) * t, G, rhs, u_max)
     use = fired & alt.feasible

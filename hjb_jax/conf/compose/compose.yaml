@@ -2,9 +2,9 @@
 # hjb_jax.cli.compose.ComposeConfig (unknown keys fail).
 defaults:
   - compose_schema
+  - _self_                     # first: a scenario may set the composer's keys for its scene (crowd.yaml)
   - scenario: street_crossing
   - robot: single_integrator   # | unicycle (robot.r_omega=0.1) | double_integrator
-  - _self_
 
 goal: null        # goal primitive directory (hjb-train element=goal ...)
 obstacle: null    # car primitive directory, reused for every car (rotated by pi in -x lanes)
