@@ -280,3 +280,35 @@ def test_noise_zero_is_the_noiseless_loop_and_noise_perturbs_what_it_names():
     assert not np.allclose(step, float(scene.dt) * np.asarray(ep.u)[:, :10], atol=1e-4)
     step = np.diff(np.asarray(base.agent), axis=1)[:, :10]
     assert np.allclose(step, float(scene.dt) * np.asarray(base.u)[:, :10], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_learned_speed_family_against_eq9_at_three_speeds(tmp_path):
+    """Two default B-spline primitives of the person disc (r 0.3) at 0.4 and 0.8, as one family,
+    against Eq. (9) at 0.4, 0.6 (between: the interpolation rule) and 0.8 on the disc of radius 5
+    outside the element. Measured (2-core CPU, 2026-12-17) with the six members 0.4..0.9 of
+    docs/composition.md: V rel. RMSE 0.006 to 0.0095, cosine >= 0.9993 at every speed; bar here
+    0.03 / 0.99 (the 0.4 spacing adds about 0.3% of interpolation error, measured on exact members)."""
+    from hjb_jax import load_primitive
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    members = []
+    for s in (0.4, 0.8):
+        cfg, d = train_config(["element=circle", "element.radius=0.3", f"element.velocity=[{s},0.0]", "discount=0",
+                               "progress=false", "figures=false"])
+        run(cfg, tmp_path / f"p{s}", resolved=d)
+        members.append(load_primitive(tmp_path / f"p{s}"))
+    fam = speed_family(members)
+    c = Circle(0.3)
+    rng = np.random.default_rng(0)
+    r, a = 5.0 * np.sqrt(rng.uniform(0.01, 1.0, 6000)), rng.uniform(-np.pi, np.pi, 6000)
+    x = np.c_[r * np.cos(a), r * np.sin(a)]
+    x = jnp.asarray(x[np.linalg.norm(x, axis=1) > 0.3], jnp.float32)
+    for s in (0.4, 0.6, 0.8):
+        V, U = fam.value_policy(x, jnp.full(x.shape[0], s, jnp.float32))
+        Ve, Ue = ref.exact_moving(c, jnp.asarray([s, 0.0], jnp.float32), 0.5, x)
+        rel = float(jnp.sqrt(jnp.mean((V - Ve) ** 2) / jnp.mean(Ve ** 2)))
+        cos = np.sum(np.asarray(U) * np.asarray(Ue), 1) / np.maximum(
+            np.linalg.norm(U, axis=1) * np.linalg.norm(Ue, axis=1), 1e-12)
+        assert rel <= 0.03 and cos.mean() >= 0.99, (s, rel, cos.mean())

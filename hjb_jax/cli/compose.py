@@ -5,6 +5,16 @@
                 [robot=single_integrator|unicycle|double_integrator] [robot.r_omega=0.1]
                 [scenario.start_heading=RAD] [out_dir=DIR]
 
+    hjb-compose scenario=crowd|clutter|doorway goal=DIR ['people=[DIR,...]'] ['obstacles=[DIR,...]'] [wall=DIR]
+                [noise.position=0.05] [noise.velocity=..] [noise.actuation=..]
+
+``scenario`` picks the scene by its ``kind``: the street crossings (``street_crossing``,
+``dense_traffic``: ``obstacle=`` is the car) or the scenes of ``hjb_jax.scenarios.field``: the crowd
+reads ``people`` (one primitive per trained speed, a speed family), the clutter ``obstacles`` (one
+per ``scenario.obstacle_shapes``), the doorway ``wall`` and ``people``; their yamls also set the
+composer's ``clearance``, ``c`` and ``deadlock`` for the scene. ``noise.*`` perturbs the observed
+element positions and velocities and the applied input (standard deviations, every step).
+
 ``robot`` is the agent's robot (the single integrator by default); learned primitives must
 have been trained for it. The unicycle starts facing ``scenario.start_heading`` (default:
 facing the goal), the double integrator at rest; ``controller=oracle`` works for all three.
