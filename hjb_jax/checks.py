@@ -29,6 +29,19 @@ def check_finite(name: str, v) -> float:
     return fv
 
 
+def check_optional_finite(name: str, v) -> float | None:
+    """``None`` or ``float(v)``; ``ConfigError`` naming ``name`` unless ``v`` is null or a finite number."""
+    if v is None:
+        return None
+    try:
+        fv = float(v)
+    except (TypeError, ValueError):
+        fv = math.nan
+    if not math.isfinite(fv):
+        raise ConfigError(f"{name} must be a finite number or null (got {v!r})")
+    return fv
+
+
 def check_positive(name: str, v) -> float:
     """``float(v)``; ``ConfigError`` naming ``name`` unless ``v`` is a finite number > 0."""
     fv = check_finite(name, v)

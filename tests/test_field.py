@@ -89,7 +89,8 @@ def test_doorway_person_walks_through_the_door():
     assert np.allclose(walls[:, :, 1], cfg.wall_y) and np.allclose(np.abs(walls[:, :, 0]), 0.5 * cfg.door_width + 2.0)
     assert np.all(np.abs(P[:, 2, 0]) <= cfg.person_offset + 1e-6)
     assert np.all((P[:, 2, 1] >= 7.0 - 1e-6) & (P[:, 2, 1] <= 8.5 + 1e-6))
-    assert np.all(V[:, :2] == 0) and np.all(V[:, 2, 0] == 0) and np.all((-V[:, 2, 1] >= 0.5 - 1e-6) & (-V[:, 2, 1] <= 0.7 + 1e-6))
+    assert np.all(V[:, :2] == 0) and np.all(V[:, 2, 0] == 0)
+    assert np.all((-V[:, 2, 1] >= 0.5 - 1e-6) & (-V[:, 2, 1] <= 0.7 + 1e-6))
 
 
 @pytest.mark.parametrize("cfg, field, match", [
@@ -212,7 +213,8 @@ def _exact_composer(scene, cfg, **kw):
     P, H, V = (np.asarray(a) for a in w)
     owner = {j: k for k, idx in enumerate(scene.classes) for j in idx}
     specs = [ElementSpec(goal, position=np.asarray(scene.goal_position), role="goal")]
-    specs += [ElementSpec(per[owner[j]], position=P[j], heading=float(H[j]), velocity=V[j]) for j in range(scene.n_cars)]
+    specs += [ElementSpec(per[owner[j]], position=P[j], heading=float(H[j]), velocity=V[j])
+              for j in range(scene.n_cars)]
     return make_composer(specs, **kw)
 
 

@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from hjb_jax.element.shape_io import shape_to_dict
 from hjb_jax.element.robots import robot_to_dict
+from hjb_jax.element.shape_io import shape_to_dict
 from hjb_jax.primitive.core import Primitive
 from hjb_jax.reference import exact as ref
 

@@ -79,13 +79,7 @@ class ElementSpec:
         if not isinstance(self.primitive.model, ValueModel):
             raise ValueError(f"element '{label}': the primitive's model must implement hjb_jax.models.ValueModel "
                              f"(value, policy, value_policy, prepared; got {type(self.primitive.model).__name__})")
-        pos = np.asarray(check_pair(f"element '{label}': position", self.position))
-        vel = np.asarray(check_pair(f"element '{label}': velocity", self.velocity))
-        th = float(self.heading)
-        if not math.isfinite(th):
-            raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
-        if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
-            raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
+        pos, vel, th = self._pose(label)
         object.__setattr__(self, "position", tuple(pos.tolist()))
         object.__setattr__(self, "velocity", tuple(vel.tolist()))
         object.__setattr__(self, "heading", th)
@@ -110,9 +104,8 @@ class ElementSpec:
                 f"(heading {th:g} rad) is {(np.round(local, 6) + 0.0).tolist()}, but its primitive was "
                 f"trained moving at {trained.tolist()}{hint}")
 
-    def _check_family(self, label: str) -> None:
-        if self.role != "obstacle":
-            raise ValueError(f"element '{label}': a speed family is an obstacle (got role {self.role!r})")
+    def _pose(self, label: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """The checked position (2,), velocity (2,) and heading; ``c`` checked too."""
         pos = np.asarray(check_pair(f"element '{label}': position", self.position))
         vel = np.asarray(check_pair(f"element '{label}': velocity", self.velocity))
         th = float(self.heading)
@@ -120,6 +113,12 @@ class ElementSpec:
             raise ValueError(f"element '{label}': heading must be finite (got {self.heading!r})")
         if self.c is not None and not (math.isfinite(float(self.c)) and float(self.c) > 0):
             raise ValueError(f"element '{label}': c must be > 0 (got {self.c!r})")
+        return pos, vel, th
+
+    def _check_family(self, label: str) -> None:
+        if self.role != "obstacle":
+            raise ValueError(f"element '{label}': a speed family is an obstacle (got role {self.role!r})")
+        pos, vel, th = self._pose(label)
         c, s = math.cos(th), math.sin(th)
         along, across = c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]
         if abs(across) > self.tol * (1.0 + abs(along)):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+
 def _safety_field(controller, cars, xs, ys, rest=()):
     """min over active obstacles of h_j on a grid of positions (NaN where none is active); the
     other coordinates of the agent's state (heading, velocity) are held at ``rest``."""

@@ -155,7 +155,7 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
                           f"square is ({_describe(scene.goal_shape)}): the agent would stop at the wrong "
                           "boundary; train a goal of that size, or set scenario.goal_size to the primitive's")
     per = []
-    for k, (shape, name) in enumerate(zip(scene.shapes, scene.class_names)):
+    for shape, name in zip(scene.shapes, scene.class_names):
         if name == "person":
             members = [load_primitive(resolve(str(d))) for d in cfg.people]
             try:

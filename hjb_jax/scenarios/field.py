@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from hjb_jax.checks import ConfigError, check_finite, check_nonneg, check_pair, check_positive
+from hjb_jax.checks import ConfigError, check_finite, check_nonneg, check_optional_finite, check_pair, check_positive
 from hjb_jax.compose.frames import to_element_frame
 from hjb_jax.element.geometry import Circle, Rectangle, make_shape
 from hjb_jax.element.robots import Robot, SingleIntegrator
@@ -173,13 +173,7 @@ def _common(cfg, prefix):
     gw, gh = check_pair(f"{prefix}goal_size", cfg.goal_size)
     check_positive(f"{prefix}goal_size[0]", gw)
     check_positive(f"{prefix}goal_size[1]", gh)
-    if cfg.start_heading is not None:
-        try:
-            ok = math.isfinite(float(cfg.start_heading))
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ConfigError(f"{prefix}start_heading must be a finite number or null (got {cfg.start_heading!r})")
+    check_optional_finite(f"{prefix}start_heading", cfg.start_heading)
     check_positive(f"{prefix}dt", cfg.dt)
     _int_at_least(f"{prefix}horizon", cfg.horizon, 1)
     check_positive(f"{prefix}u_max", cfg.u_max)
@@ -241,7 +235,8 @@ def _validate_crowd(cfg: Crowd, p: str):
     R = check_positive(f"{p}arena_radius", cfg.arena_radius)
     check_nonneg(f"{p}direction_noise", cfg.direction_noise)
     if float(cfg.direction_noise) >= 0.5 * math.pi:
-        raise ConfigError(f"{p}direction_noise must be < pi/2 so that people cross the arena (got {cfg.direction_noise})")
+        raise ConfigError(f"{p}direction_noise must be < pi/2 so that people cross the arena "
+                          f"(got {cfg.direction_noise})")
     gap = check_positive(f"{p}spawn_gap", cfg.spawn_gap)
     r = _common(cfg, p)
     gw, gh = (float(v) for v in cfg.goal_size)
@@ -318,7 +313,8 @@ def _validate_doorway(cfg: Doorway, p: str):
                           f"({0.5 * door - rp:g}): the person walks through the door")
     if not (y0 <= y1 and y0 - rp > wy + 0.5 * h):
         raise ConfigError(f"{p}person_start must be [lo, hi] with lo <= hi, above the walls "
-                          f"(lo - person_radius > wall_y + wall_size[1]/2 = {wy + 0.5 * h:g}); got {list(cfg.person_start)}")
+                          f"(lo - person_radius > wall_y + wall_size[1]/2 = {wy + 0.5 * h:g}); "
+                          f"got {list(cfg.person_start)}")
     sx, sy = (float(v) for v in cfg.start)
     gx, gy = (float(v) for v in cfg.goal)
     gh = 0.5 * float(cfg.goal_size[1])

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from hjb_jax.checks import ConfigError, check_nonneg, check_pair, check_positive
+from hjb_jax.checks import ConfigError, check_nonneg, check_optional_finite, check_pair, check_positive
 from hjb_jax.compose.frames import to_element_frame
 from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.geometry import Rectangle
@@ -128,13 +128,7 @@ def validate_street_crossing(cfg: StreetCrossing, prefix: str = "scenario.") -> 
     check_positive(f"{prefix}goal_size[0]", gw)
     check_positive(f"{prefix}goal_size[1]", gh)
     check_pair(f"{prefix}start", cfg.start)
-    if cfg.start_heading is not None:
-        try:
-            ok = math.isfinite(float(cfg.start_heading))
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ConfigError(f"{prefix}start_heading must be a finite number or null (got {cfg.start_heading!r})")
+    check_optional_finite(f"{prefix}start_heading", cfg.start_heading)
     check_pair(f"{prefix}goal", cfg.goal)
     gap = check_positive(f"{prefix}car_gap", cfg.car_gap)
     jit = check_nonneg(f"{prefix}car_jitter", cfg.car_jitter)
