@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 
 # Two pytest workers: the suite is bound by single-threaded XLA compiles and subprocess start-ups,
 # so both cores pay off (measured on this 2-core CPU: 7 min 15 s against about 11 min serially).
+# The 15 slowest tests are listed at the end, so a CI log shows where the budget goes.
 test: install
-	$(BIN)/python -m pytest -n 2
+	$(BIN)/python -m pytest -n 2 --durations=15
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow

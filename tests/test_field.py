@@ -314,3 +314,43 @@ def test_learned_speed_family_against_eq9_at_three_speeds(tmp_path):
         cos = np.sum(np.asarray(U) * np.asarray(Ue), 1) / np.maximum(
             np.linalg.norm(U, axis=1) * np.linalg.norm(Ue, axis=1), 1e-12)
         assert rel <= 0.03 and cos.mean() >= 0.99, (s, rel, cos.mean())
+
+
+def _saved(path, shape, velocity=(0.0, 0.0), kind="obstacle"):
+    """A small GP primitive of ``shape`` written to ``path`` (its numbers do not matter here)."""
+    from hjb_jax.element.cost import Cost
+    from hjb_jax.models.gp import GPModel, disc_base_points
+    from hjb_jax.primitive.core import Primitive, save_primitive
+
+    m = GPModel(disc_base_points(3.0, 1.0), 0.75)
+    m = m.with_heads(critic_head=jnp.ones(m.n_base), actor_head=jnp.zeros((m.n_base, 2)))
+    save_primitive(path, Primitive(model=m, shape=shape, velocity=jnp.asarray(velocity, jnp.float32), cost=Cost(0.5),
+                                   discount=jnp.float32(0.0), domain_radius=jnp.float32(5.5),
+                                   u_max=jnp.float32(1.0), kind=kind))
+    return str(path)
+
+
+def test_a_primitive_of_another_shape_is_refused_naming_both(tmp_path):
+    """The street and the field scenes check each learned primitive's shape against the scene's."""
+    from hjb_jax.config.compose import ComposeConfig
+    from hjb_jax.runs.compose import build_controller, build_scene
+
+    goal1 = _saved(tmp_path / "goal1", Rectangle(1.0, 1.0), kind="goal")
+    goal2 = _saved(tmp_path / "goal2", Rectangle(2.0, 2.0), kind="goal")
+    car = _saved(tmp_path / "car", Rectangle(4.0, 2.0), velocity=(0.8, 0.0))
+    cfg = ComposeConfig(goal=goal1, obstacle=car)
+    with pytest.raises(ConfigError, match=r"goal: .*width=1\.0.*goal square is .*width=2\.0.*scenario\.goal_size"):
+        build_controller(cfg, build_scene(cfg))
+    cfg = ComposeConfig(goal=goal2, obstacle=car, scenario=S.StreetCrossing(car_size=[3.0, 1.5]))
+    with pytest.raises(ConfigError, match=r"obstacle: .*width=4\.0.*car is .*width=3\.0.*scenario\.car_size"):
+        build_controller(cfg, build_scene(cfg))
+    wall = _saved(tmp_path / "wall", Rectangle(3.0, 0.4))
+    person = _saved(tmp_path / "person", Circle(0.3), velocity=(0.6, 0.0))
+    cfg = ComposeConfig(scenario=S.Doorway(speed_range=[0.6, 0.6]), goal=goal2, wall=wall, people=[person])
+    with pytest.raises(ConfigError, match=r"wall: .*width=3\.0.*wall is .*width=4\.0"):
+        build_controller(cfg, build_scene(cfg))
+    cfg.wall = _saved(tmp_path / "wall4", Rectangle(4.0, 0.4))
+    assert build_controller(cfg, build_scene(cfg)) is not None
+    cfg.scenario = S.Doorway(speed_range=[0.5, 0.7])
+    with pytest.raises(ConfigError, match=r"scenario\.speed_range\[0\]: speed 0\.5 lies outside .*\[0\.6, 0\.6\]"):
+        build_controller(cfg, build_scene(cfg))

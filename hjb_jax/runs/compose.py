@@ -45,6 +45,8 @@ def build_controller(cfg: ComposeConfig, scene):
     else:
         goal, car = _learned_primitives(cfg)
         _check_robot(scene.robot, {"goal": goal, "obstacle": car})
+        _check_shape("goal", goal, scene.goal_shape, "goal square", "scenario.goal_size")
+        _check_shape("obstacle", car, scene.car_shape, "car", "scenario.car_size")
     try:
         specs = element_specs(scene, goal, car)
         return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
@@ -116,6 +118,15 @@ def _same_shape(a, b) -> bool:
                for k in da if k != "kind")
 
 
+def _check_shape(key: str, prim, shape, what: str, setting: str) -> None:
+    """ConfigError naming ``key`` and both shapes unless the primitive's element is ``shape``
+    (a goal of another size would stop the agent at the wrong boundary; an obstacle of another
+    size would keep the wrong margin)."""
+    if not _same_shape(prim.shape, shape):
+        raise ConfigError(f"{key}: the primitive's element is ({_describe(prim.shape)}), but the scene's {what} "
+                          f"is ({_describe(shape)}): train a primitive of that shape, or set {setting} to match")
+
+
 def _describe(shape) -> str:
     from hjb_jax.element.geometry import shape_to_dict
 
@@ -150,10 +161,7 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
             raise ConfigError(str(e)) from None
 
     goal = load_primitive(resolve(cfg.goal))
-    if not _same_shape(goal.shape, scene.goal_shape):
-        raise ConfigError(f"goal: the primitive's element is ({_describe(goal.shape)}), but the scene's goal "
-                          f"square is ({_describe(scene.goal_shape)}): the agent would stop at the wrong "
-                          "boundary; train a goal of that size, or set scenario.goal_size to the primitive's")
+    _check_shape("goal", goal, scene.goal_shape, "goal square", "scenario.goal_size")
     per = []
     for shape, name in zip(scene.shapes, scene.class_names):
         if name == "person":
@@ -171,10 +179,7 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
         else:
             i = int(name.split()[1])
             prim, key = load_primitive(resolve(str(cfg.obstacles[i]))), f"obstacles[{i}]"
-        if not _same_shape(prim.shape, shape):
-            raise ConfigError(f"{key}: the primitive's element is ({_describe(prim.shape)}), but the scene's "
-                              f"{name} is ({_describe(shape)}): train a primitive of that shape, or set the "
-                              "scenario's size to the primitive's")
+        _check_shape(key, prim, shape, name, "the scenario's size")
         per.append(prim)
     return goal, per
 
