@@ -131,18 +131,20 @@ def test_speed_family_interpolates_to_the_exact_moving_value():
     c = Circle(0.3)
     fam = speed_family([exact_primitive(c, velocity=(s, 0.0)) for s in (0.8, 0.4, 0.6)])  # any order
     assert np.allclose(np.asarray(fam.speeds), [0.4, 0.6, 0.8])
-    x = _ring()
+    x = _ring(600)
+    fam_vp = jax.jit(lambda x, s: fam.value_policy(x, s))
+    eq9 = jax.jit(lambda x, s: ref.exact_moving(c, jnp.stack([s, 0.0]), 0.5, x))
     for s in (0.4, 0.5, 0.6, 0.7, 0.8):
-        V, U = fam.value_policy(x, jnp.full(x.shape[0], s, jnp.float32))
-        Ve, Ue = ref.exact_moving(c, jnp.asarray([s, 0.0], jnp.float32), 0.5, x)
+        V, U = fam_vp(x, jnp.full(x.shape[0], s, jnp.float32))
+        Ve, Ue = eq9(x, jnp.float32(s))
         rel = float(jnp.sqrt(jnp.mean((V - Ve) ** 2) / jnp.mean(Ve ** 2)))
         assert rel <= (1e-6 if s in (0.4, 0.6, 0.8) else 5e-3), (s, rel)
         cos = np.sum(np.asarray(U) * np.asarray(Ue), 1) / np.linalg.norm(U, axis=1) / np.linalg.norm(Ue, axis=1)
         assert cos.mean() >= 0.999, (s, cos.mean())
     # a mixed batch: each point at its own speed
     sp = jnp.asarray(np.random.default_rng(1).uniform(0.4, 0.8, x.shape[0]), jnp.float32)
-    V, _ = fam.value_policy(x, sp)
-    Ve = jax.vmap(lambda xi, si: ref.exact_moving(c, jnp.stack([si, 0.0]), 0.5, xi[None])[0][0])(x, sp)
+    V, _ = fam_vp(x, sp)
+    Ve = jax.jit(jax.vmap(lambda xi, si: eq9(xi[None], si)[0][0]))(x, sp)
     assert float(jnp.sqrt(jnp.mean((V - Ve) ** 2) / jnp.mean(Ve ** 2))) <= 5e-3
 
 
@@ -196,13 +198,13 @@ def test_with_motion_equals_a_composer_built_with_those_motions():
     a, b = build(h0, v0), build(h1, v1)
     turned = jax.jit(lambda c, h, v: c.with_motion(h, v))(a, jnp.asarray(h1), jnp.asarray(v1))
     pos = jnp.asarray([[0.5, 2.0], [-0.5, 1.5]], jnp.float32)
+    step = jax.jit(compose_step)
     for agent in ([0.0, 0.0], [0.3, 1.2], [-1.0, 1.0]):
-        ua, ia = compose_step(turned, jnp.asarray(agent), pos)
-        ub, ib = compose_step(b, jnp.asarray(agent), pos)
+        ua, ia = step(turned, jnp.asarray(agent), pos)
+        ub, ib = step(b, jnp.asarray(agent), pos)
         assert np.allclose(ua, ub, atol=1e-6) and np.allclose(ia.V, ib.V, atol=1e-6)
         assert np.allclose(ia.G, ib.G, atol=1e-6)
-    assert not np.allclose(compose_step(a, jnp.asarray([0.3, 1.2]), pos)[1].V,
-                           compose_step(b, jnp.asarray([0.3, 1.2]), pos)[1].V)
+    assert not np.allclose(step(a, jnp.asarray([0.3, 1.2]), pos)[1].V, step(b, jnp.asarray([0.3, 1.2]), pos)[1].V)
 
 
 # ----------------------------------------------------------------------------- closed loops
@@ -264,7 +266,7 @@ def test_scenario_kind_picks_the_dataclass_and_refuses_unknown_keys():
 
 
 def test_noise_zero_is_the_noiseless_loop_and_noise_perturbs_what_it_names():
-    cfg = S.Doorway(horizon=60)
+    cfg = S.Doorway(horizon=40)
     scene = S.field_scene(cfg)
     comp = _exact_composer(scene, cfg, V_min=0.3)
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
@@ -276,8 +278,7 @@ def test_noise_zero_is_the_noiseless_loop_and_noise_perturbs_what_it_names():
         # the world is the same draw; the agent's path differs
         assert np.array_equal(np.asarray(ep.cars), np.asarray(base.cars)), kw
         assert not np.allclose(np.asarray(ep.agent), np.asarray(base.agent)), kw
-    # actuation noise moves the agent off the input it reports: agent steps != dt * u
-    ep = S.rollout_batch(scene, comp, keys, S.Noise(actuation=0.1))
+    # actuation noise (the last episode batch) moves the agent off the input it reports
     step = np.diff(np.asarray(ep.agent), axis=1)[:, :10]
     assert not np.allclose(step, float(scene.dt) * np.asarray(ep.u)[:, :10], atol=1e-4)
     step = np.diff(np.asarray(base.agent), axis=1)[:, :10]
