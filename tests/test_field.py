@@ -20,6 +20,7 @@ from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.geometry import Circle, Rectangle
 from hjb_jax.primitive.exact import exact_primitive
 from hjb_jax.reference import exact as ref
+from hjb_jax.scenarios.field import element_specs as field_element_specs
 
 KEYS = jax.random.split(jax.random.PRNGKey(3), 64)
 
@@ -60,10 +61,7 @@ def test_clutter_obstacles_keep_the_passage_and_stay_in_the_region():
     scene = S.field_scene(cfg)
     w = _worlds(scene)
     P, H = np.asarray(w.positions), np.asarray(w.headings)
-    shapes = [None] * scene.n_cars
-    for shape, idx in zip(scene.shapes, scene.classes):
-        for j in idx:
-            shapes[j] = shape
+    shapes = [scene.shapes[k] for k in scene.owner]
     x0, y0, x1, y1 = cfg.region
     worst = np.inf
     for b in range(8):
@@ -211,13 +209,7 @@ def test_with_motion_equals_a_composer_built_with_those_motions():
 def _exact_composer(scene, cfg, **kw):
     goal = exact_primitive(scene.goal_shape, kind="goal")
     per = [exact_family(s, cfg.speed_range) if m else exact_primitive(s) for s, m in zip(scene.shapes, scene.moving)]
-    w = S.initial_world(scene, jax.random.PRNGKey(0))
-    P, H, V = (np.asarray(a) for a in w)
-    owner = {j: k for k, idx in enumerate(scene.classes) for j in idx}
-    specs = [ElementSpec(goal, position=np.asarray(scene.goal_position), role="goal")]
-    specs += [ElementSpec(per[owner[j]], position=P[j], heading=float(H[j]), velocity=V[j])
-              for j in range(scene.n_cars)]
-    return make_composer(specs, **kw)
+    return make_composer(field_element_specs(scene, goal, per, S.initial_world(scene, jax.random.PRNGKey(0))), **kw)
 
 
 @pytest.mark.parametrize("cfg", [S.Doorway(horizon=250), S.Clutter(horizon=250)], ids=["doorway", "clutter"])

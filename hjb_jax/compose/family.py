@@ -125,9 +125,6 @@ class SpeedFamily(eqx.Module):
             U = U + w[k][:, None] * Uk
         return V, U
 
-    def value(self, x, speed):
-        return self.value_policy(x, speed)[0]
-
     def prepared(self) -> SpeedFamily:
         """Members in the form fastest to evaluate every step (``ValueModel.prepared``)."""
         return eqx.tree_at(lambda f: f.members, self,

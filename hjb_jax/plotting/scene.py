@@ -30,11 +30,7 @@ def _safety_field(controller, cars, xs, ys, rest=()):
 def _element_shapes(scene) -> list:
     """The shape of each element (J entries): the street's car, or each field element's class shape."""
     if hasattr(scene, "classes"):
-        out = [None] * scene.n_cars
-        for shape, idx in zip(scene.shapes, scene.classes):
-            for j in idx:
-                out[j] = shape
-        return out
+        return [scene.shapes[k] for k in scene.owner]
     return [scene.car_shape] * scene.n_cars
 
 
@@ -49,11 +45,7 @@ def _outline(shape, pos, heading):
 def _colours(scene) -> list:
     """Moving elements blue, static ones grey."""
     if hasattr(scene, "classes"):
-        out = ["tab:blue"] * scene.n_cars
-        for mov, idx in zip(scene.moving, scene.classes):
-            for j in idx:
-                out[j] = "tab:blue" if mov else "0.45"
-        return out
+        return ["tab:blue" if scene.moving[k] else "0.45" for k in scene.owner]
     return ["tab:blue"] * scene.n_cars
 
 

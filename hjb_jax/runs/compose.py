@@ -37,7 +37,6 @@ def build_controller(cfg: ComposeConfig, scene):
         from hjb_jax.compose.oracle import make_oracle
 
         return make_oracle(scene, c=cfg.c, margin=cfg.oracle_margin)
-    from hjb_jax.compose.composer import make_composer
     from hjb_jax.scenarios.street import element_specs
 
     if cfg.controller == "exact":
@@ -48,12 +47,30 @@ def build_controller(cfg: ComposeConfig, scene):
         _check_shape("goal", goal, scene.goal_shape, "goal square", "scenario.goal_size")
         _check_shape("obstacle", car, scene.car_shape, "car", "scenario.car_size")
     try:
-        specs = element_specs(scene, goal, car)
-        return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
-                             domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
-                             deadlock=cfg.deadlock)
+        return _composer(cfg, scene, element_specs(scene, goal, car))
     except ValueError as e:
         raise ConfigError(f"obstacle={cfg.obstacle}: {e}") from None
+
+
+def _composer(cfg: ComposeConfig, scene, specs):
+    """The composer of ``cfg``'s settings on ``specs`` (raises ValueError on a bad scene)."""
+    from hjb_jax.compose.composer import make_composer
+
+    return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
+                         domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
+                         deadlock=cfg.deadlock)
+
+
+def _resolve(cfg: ComposeConfig, name: str) -> str:
+    """A primitive directory: ``name`` itself, or its entry in ``cfg.library`` (ConfigError if none)."""
+    if not cfg.library:
+        return name
+    from hjb_jax.primitive.library import LibraryError, resolve
+
+    try:
+        return str(resolve(cfg.library, name))
+    except LibraryError as e:
+        raise ConfigError(str(e)) from None
 
 
 def _check_robot(robot, prims: dict) -> None:
@@ -72,15 +89,7 @@ def _check_robot(robot, prims: dict) -> None:
 def _learned_primitives(cfg: ComposeConfig):
     from hjb_jax.primitive.core import load_primitive
 
-    goal_dir, car_dir = cfg.goal, cfg.obstacle
-    if cfg.library:
-        from hjb_jax.primitive.library import LibraryError, resolve
-
-        try:
-            goal_dir, car_dir = resolve(cfg.library, cfg.goal), resolve(cfg.library, cfg.obstacle)
-        except LibraryError as e:
-            raise ConfigError(str(e)) from None
-    return load_primitive(goal_dir), load_primitive(car_dir)
+    return load_primitive(_resolve(cfg, cfg.goal)), load_primitive(_resolve(cfg, cfg.obstacle))
 
 
 def _exact_primitives(cfg: ComposeConfig):
@@ -150,22 +159,14 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
         return goal, per
 
     def resolve(name):
-        if not cfg.library:
-            return name
-        from hjb_jax.primitive.library import LibraryError
-        from hjb_jax.primitive.library import resolve as lib_resolve
-
-        try:
-            return lib_resolve(cfg.library, name)
-        except LibraryError as e:
-            raise ConfigError(str(e)) from None
+        return _resolve(cfg, str(name))
 
     goal = load_primitive(resolve(cfg.goal))
     _check_shape("goal", goal, scene.goal_shape, "goal square", "scenario.goal_size")
     per = []
     for shape, name in zip(scene.shapes, scene.class_names):
         if name == "person":
-            members = [load_primitive(resolve(str(d))) for d in cfg.people]
+            members = [load_primitive(resolve(d)) for d in cfg.people]
             try:
                 prim = speed_family(members, name="people")
                 lo, hi = (float(v) for v in sc.speed_range)
@@ -178,7 +179,7 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
             prim, key = load_primitive(resolve(cfg.wall)), "wall"
         else:
             i = int(name.split()[1])
-            prim, key = load_primitive(resolve(str(cfg.obstacles[i]))), f"obstacles[{i}]"
+            prim, key = load_primitive(resolve(cfg.obstacles[i])), f"obstacles[{i}]"
         _check_shape(key, prim, shape, name, "the scenario's size")
         per.append(prim)
     return goal, per
@@ -187,24 +188,13 @@ def _field_primitives(cfg: ComposeConfig, scene) -> tuple:
 def _field_controller(cfg: ComposeConfig, scene):
     """The composer on a field scene's primitives. Element poses come from seed 0's world (the
     checks need one); each episode turns it to its own (:func:`hjb_jax.scenarios.oriented`)."""
-    from hjb_jax.compose.composer import make_composer
-    from hjb_jax.compose.spec import ElementSpec
+    from hjb_jax.scenarios.field import element_specs
 
     goal, per = _field_primitives(cfg, scene)
     if cfg.controller == "learned":
         _check_robot(scene.robot, {"goal": goal, **{n: p for n, p in zip(scene.class_names, per)}})
-    world = S.initial_world(scene, jax.random.PRNGKey(0))
-    P, H, V = (np.asarray(a) for a in world)
-    owner = {j: k for k, idx in enumerate(scene.classes) for j in idx}
     try:
-        specs = [ElementSpec(goal, position=np.asarray(scene.goal_position), role="goal", name="goal")]
-        for j in range(scene.n_cars):
-            k = owner[j]
-            specs.append(ElementSpec(per[k], position=P[j], heading=float(H[j]), velocity=V[j], role="obstacle",
-                                     name=f"{scene.class_names[k]} {j}"))
-        return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
-                             domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
-                             deadlock=cfg.deadlock)
+        return _composer(cfg, scene, element_specs(scene, goal, per, S.initial_world(scene, jax.random.PRNGKey(0))))
     except ValueError as e:
         raise ConfigError(str(e)) from None
 

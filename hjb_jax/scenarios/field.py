@@ -40,10 +40,13 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from hjb_jax.checks import ConfigError, check_finite, check_nonneg, check_optional_finite, check_pair, check_positive
 from hjb_jax.compose.frames import to_element_frame
+from hjb_jax.compose.spec import ElementSpec
 from hjb_jax.element.geometry import Circle, Rectangle, make_shape
 from hjb_jax.element.robots import Robot, SingleIntegrator
+from hjb_jax.scenarios.street import start_state
 
-__all__ = ["FIELD_KINDS", "Clutter", "Crowd", "Doorway", "Field", "World", "field_clearance", "field_scene",
+__all__ = ["FIELD_KINDS", "Clutter", "Crowd", "Doorway", "Field", "World", "element_specs", "field_clearance",
+           "field_scene",
            "initial_world", "validate_field"]
 
 FIELD_KINDS = ("crowd", "clutter", "doorway")
@@ -422,11 +425,27 @@ class Field(eqx.Module):
         """J, the number of elements (the street's name for it, shared by the rollout and metrics)."""
         return sum(len(c) for c in self.classes)
 
+    @property
+    def owner(self) -> tuple[int, ...]:
+        """(J,) static: the class of each element."""
+        out = [0] * self.n_cars
+        for k, idx in enumerate(self.classes):
+            for j in idx:
+                out[j] = k
+        return tuple(out)
 
-def _start_state(cfg, robot: Robot) -> np.ndarray:
-    from hjb_jax.scenarios.street import start_state
 
-    return start_state(cfg, robot)
+def element_specs(scene: Field, goal_primitive, class_primitives, world: World) -> list[ElementSpec]:
+    """The scene as composer elements: the goal, then every element with its class's primitive
+    (or speed family) at ``world``'s pose and velocity (one seed's; the rollout turns the composer
+    to each seed's own, ``Composer.with_motion``). Raises ``ValueError`` where a primitive cannot
+    serve an element's motion (see :class:`ElementSpec`)."""
+    P, H, V = (np.asarray(a) for a in world)
+    specs = [ElementSpec(goal_primitive, position=np.asarray(scene.goal_position), role="goal", name="goal")]
+    for j, k in enumerate(scene.owner):
+        specs.append(ElementSpec(class_primitives[k], position=P[j], heading=float(H[j]), velocity=V[j],
+                                 role="obstacle", name=f"{scene.class_names[k]} {j}"))
+    return specs
 
 
 def field_scene(cfg, robot: Robot | None = None) -> Field:
@@ -470,7 +489,7 @@ def field_scene(cfg, robot: Robot | None = None) -> Field:
         shapes, classes = (Rectangle(w, h), Circle(float(cfg.person_radius))), ((0, 1), (2,))
         names, moving = ("wall", "person"), (False, True)
     return Field(shapes=shapes, goal_shape=Rectangle(*cfg.goal_size), goal_position=jnp.asarray(cfg.goal, f32),
-                 start=jnp.asarray(_start_state(cfg, robot), f32), layout=layout, dt=f32(cfg.dt),
+                 start=jnp.asarray(start_state(cfg, robot), f32), layout=layout, dt=f32(cfg.dt),
                  u_max=f32(cfg.u_max), agent_radius=f32(cfg.agent_radius), classes=classes, class_names=names,
                  moving=moving, name=str(cfg.kind), horizon=int(cfg.horizon), robot=robot)
 
