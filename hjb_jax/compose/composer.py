@@ -124,6 +124,9 @@ class Composer(eqx.Module):
             on a moving element.
         positional: static; the robot's input is a world-frame planar vector (its element-frame
             map is the rotation: the integrators), so positions can steer the deadlock rule.
+        risk_kappa: static ``kappa >= 0`` of the risk-aware rows (:func:`_risk_rows`; 0: off, the
+            rows of Eq. (11) exactly).
+        risk_mode: static ``margin`` or ``chance``.
     """
 
     robot: Robot
@@ -145,6 +148,8 @@ class Composer(eqx.Module):
     deadlock: str = eqx.field(static=True, default="none")
     moving: tuple[bool, ...] = eqx.field(static=True, default=())  # one flag per obstacle (make_composer)
     positional: bool = eqx.field(static=True, default=False)  # the input is a world-frame planar vector
+    risk_kappa: float = eqx.field(static=True, default=0.0)
+    risk_mode: str = eqx.field(static=True, default="margin")
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
@@ -225,7 +230,8 @@ class ComposeInfo(NamedTuple):
 def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
                   V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
                   pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1,
-                  clearance: float | None = None, deadlock: str = "none") -> Composer:
+                  clearance: float | None = None, deadlock: str = "none", risk_kappa: float = 0.0,
+                  risk_mode: str = "margin") -> Composer:
     """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
 
     The defaults were tuned for GP primitives from the default trainer (q = 0.5,
@@ -260,8 +266,15 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         deadlock: ``none`` (default) or ``tangent``: where a binding obstacle row holds the agent
             away from the goal, the goal input is turned along that row's boundary
             (:func:`_tangent_goal`; issue 17, item 3).
+        risk_kappa: ``kappa >= 0``: tighten each obstacle's row by its primitive's uncertainty
+            (:func:`_risk_rows`; every obstacle primitive needs a posterior). 0 (default): off.
+        risk_mode: ``margin`` (``V_min + kappa sigma_V``) or ``chance`` (the row's own Gaussian).
     """
     goals = [e for e in elements if e.role == "goal"]
+    if not (math.isfinite(risk_kappa) and risk_kappa >= 0.0):
+        raise ValueError(f"risk.kappa must be >= 0 (got {risk_kappa})")
+    if risk_mode not in ("margin", "chance"):
+        raise ValueError(f"risk.mode must be margin or chance (got {risk_mode!r})")
     if deadlock not in ("none", "tangent"):
         raise ValueError(f"deadlock must be none or tangent (got {deadlock!r})")
     obstacles = [e for e in elements if e.role == "obstacle"]
@@ -296,6 +309,15 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
     u_max = float(g.primitive.u_max) if u_max is None else float(u_max)
     if not (math.isfinite(u_max) and u_max > 0):
         raise ValueError(f"u_max must be > 0 (got {u_max})")
+    if risk_kappa > 0:
+        for j, e in enumerate(obstacles):
+            nm = e.name or f"obstacle {j}"
+            if isinstance(e.primitive, SpeedFamily):
+                raise ValueError(f"{nm}: risk.kappa > 0 reads each primitive's posterior; a speed family has no "
+                                 "single one (use risk.kappa=0 with speed families)")
+            if e.primitive.posterior is None:
+                raise ValueError(f"{nm}: risk.kappa > 0 needs primitives with a posterior (trained with "
+                                 "trainer.posterior.enabled=true); this one has none")
     by_prim: dict[int, list[int]] = {}
     for j, e in enumerate(obstacles):
         by_prim.setdefault(id(e.primitive), []).append(j)
@@ -312,7 +334,8 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         return jnp.asarray([obstacles[j].speed for j in idx], f32)
 
     groups = tuple(
-        ObstacleGroup(primitive=_deployable(obstacles[idx[0]].primitive),
+        ObstacleGroup(primitive=obstacles[idx[0]].primitive if risk_kappa > 0 else
+                      _deployable(obstacles[idx[0]].primitive),  # the posterior reads the model's own rows
                       heading=jnp.asarray([obstacles[j].heading for j in idx], f32),
                       velocity=jnp.asarray([obstacles[j].velocity for j in idx], f32).reshape(len(idx), 2)
                       if reads_vel else None,
@@ -330,7 +353,7 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     groups=groups, p=f32(p), u_max=f32(u_max), domain_margin=f32(domain_margin),
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
-                    deadlock=deadlock, positional=positional,
+                    deadlock=deadlock, positional=positional, risk_kappa=float(risk_kappa), risk_mode=risk_mode,
                     moving=tuple(isinstance(e.primitive, SpeedFamily) or
                                  bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
 
@@ -510,9 +533,36 @@ def from_element_frame(robot: Robot, u_elem: Float[Array, "k m"], headings: Floa
     return jax.vmap(robot.input_from_element_frame)(u_elem, headings)
 
 
-def _group_rows(composer: Composer, agent_state, pos):
+def _risk_rows(composer: Composer, prim: Primitive, x, V, us, c, V_min, u_nom_elem):
+    """Eq. (11) tightened by the primitive's uncertainty (MATH.md section 10), in the element frame.
+
+    ``margin``: ``h = V^p - (V_min + kappa sigma_V(x))``: the uncertainty as a state-dependent
+    margin on the safety level (its derivative along the motion would need ``f``, so it enters as
+    a level, not as a function of the trajectory).
+    ``chance``: the row ``a(u*) . u <= b(V, u*)`` linearised in the uncertain ``V`` and ``u*``
+    (independent Gaussians ``sigma_V``, ``sigma_u``) has the std
+    ``s(u) = sqrt((c + lambda)^2 sigma_V^2 + sum_k ((R (u - u*))_k sigma_u,k)^2)`` (``p = 1``;
+    for ``p < 1`` the ``V`` coefficient is read at ``p = 1``); the row becomes
+    ``a . u <= b - kappa s(u_nom)`` with ``s`` read at the goal's input ``u_nom`` (the exact
+    chance row is a second-order cone in ``u``; read at ``u_nom`` it stays one half-plane, so
+    the exact two-input solver still applies).
+
+    Returns ``a (n, m), b (n,), h (n,)``."""
+    k = composer.risk_kappa
+    sv = prim.value_std(x)
+    if composer.risk_mode == "margin":
+        return cbf_row(V, us, prim, c, composer.p, V_min + k * sv, composer.v_floor, composer.sign)
+    a, b, h = cbf_row(V, us, prim, c, composer.p, V_min, composer.v_floor, composer.sign)
+    su = prim.policy_std(x)
+    du = _vec_mat(u_nom_elem - us, prim.cost.R)
+    var = ((c + prim.discount) * sv) ** 2 + jnp.sum((du * su) ** 2, -1)
+    return a, b - k * jnp.sqrt(var), h
+
+
+def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     """Eq. (11) for every obstacle, group by group (each group's primitive evaluated once on
-    its stacked relative states), returned in ``element_positions`` order.
+    its stacked relative states), returned in ``element_positions`` order. ``u_goal``: the goal
+    input in the robot's input (read by ``risk_mode=chance`` only).
 
     Returns ``V, h, active, G, rhs, lost``: (J,), (J,), (J,) bool, (J, m), (J,), () bool."""
     robot = composer.robot
@@ -523,8 +573,12 @@ def _group_rows(composer: Composer, agent_state, pos):
         vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
         x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, vel)  # (n, d)
         V, us = prim.value_policy(x, grp.speed) if grp.speed is not None else prim.model.value_policy(x)
-        a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
-                              composer.sign)
+        if composer.risk_kappa > 0:
+            u_nom = jax.vmap(robot.input_to_element_frame, in_axes=(None, 0))(u_goal, grp.heading)
+            a_loc, b, h = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
+        else:
+            a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
+                                  composer.sign)
         a = from_element_frame(robot, a_loc, grp.heading)
         ok = jnp.isfinite(b)
         for k in range(m):
@@ -589,7 +643,6 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
         raise ValueError(f"agent_state: robot {robot.name!r} has a world state of shape ({n},) "
                          f"(got shape {agent_state.shape})")
     pos = jnp.asarray(element_positions, jnp.float32).reshape(composer.n_obstacles, 2)
-    V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_state, pos)
     gp = composer.goal_position if goal_position is None else jnp.asarray(goal_position, jnp.float32)
     gv = jnp.zeros(2, jnp.float32) if composer.goal_velocity is None else composer.goal_velocity
     xg = robot.relative_state(agent_state, gp, composer.goal_heading, gv)
@@ -599,6 +652,7 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     for k in range(1, u_goal.shape[0]):
         finite = finite & jnp.isfinite(u_goal[k])
     u_goal = jnp.where(finite, u_goal, 0.0)
+    V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_state, pos, u_goal)
     if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
         w_goal, Gw = _mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G)
     else:

@@ -24,6 +24,14 @@ class NoiseConfig:
 
 
 @dataclass
+class RiskConfig:
+    """Risk-aware rows (issue 16, item 4; :func:`hjb_jax.compose.composer._risk_rows`)."""
+
+    kappa: float = 0.0  # 0: off (today's rows, bit for bit); > 0 needs primitives with a posterior
+    mode: str = "margin"  # margin: V_min + kappa sigma_V | chance: b - kappa std(row) at the goal's input
+
+
+@dataclass
 class ComposeConfig:
     """Every key of ``hjb-compose`` (Hydra structured config: unknown keys fail).
 
@@ -50,6 +58,7 @@ class ComposeConfig:
     obstacles: Optional[list] = None  # clutter: one primitive per scenario.obstacle_shapes entry
     wall: str | None = None  # doorway: the wall primitive
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    risk: RiskConfig = field(default_factory=RiskConfig)
     library: str | None = None  # with it, goal, obstacle, people, obstacles and wall are names in this library
     controller: str = "learned"  # learned | exact | oracle
     exact_q: float = 0.5  # controller=exact: the running cost q of the exact primitives
@@ -145,6 +154,12 @@ def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
         check_nonneg(f"noise.{k}", getattr(cfg.noise, k))
     if cfg.deadlock not in ("none", "tangent"):
         raise ConfigError(f"deadlock must be none or tangent (got {cfg.deadlock!r})")
+    check_nonneg("risk.kappa", cfg.risk.kappa)
+    if cfg.risk.mode not in ("margin", "chance"):
+        raise ConfigError(f"risk.mode must be margin or chance (got {cfg.risk.mode!r})")
+    if cfg.risk.kappa > 0 and cfg.controller != "learned":
+        raise ConfigError(f"risk.kappa > 0 reads the learned primitives' posteriors; controller={cfg.controller} "
+                          "has none (use risk.kappa=0)")
     if cfg.clearance is not None:
         if cfg.controller == "oracle":
             raise ConfigError("clearance sets the learned / exact composer's levels; the oracle keeps "

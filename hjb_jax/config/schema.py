@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any, Optional
 
 from hjb_jax.checks import ConfigError
+from hjb_jax.learn.posterior import PosteriorSettings
 from hjb_jax.learn.rules import DistillSettings, FirstOrderSettings, SubsolutionSettings
 
 RULES = ("maximal_subsolution", "distill", "adam", "sgd", "ppo", "sb3_ppo")
@@ -128,7 +129,8 @@ class TrainerConfig:
 
     ``rule``: maximal_subsolution (``subsolution``) | distill (``subsolution`` for
     the kernel-basis solve, then ``distill``) | adam, sgd (``first_order``) |
-    ppo, sb3_ppo (``ppo``). Settings of the rules not chosen are ignored.
+    ppo, sb3_ppo (``ppo``). Settings of the rules not chosen are ignored. ``posterior``: the error
+    bars built after a maximal-subsolution fit (``hjb_jax.learn.posterior``).
     """
 
     name: str = "default"
@@ -141,6 +143,7 @@ class TrainerConfig:
     distill: DistillSettings = field(default_factory=DistillSettings)
     first_order: FirstOrderSettings = field(default_factory=FirstOrderSettings)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
 
 
 @dataclass

@@ -118,6 +118,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     check_int_at_least("trainer.subsolution.actor_iters", s.actor_iters, 0)
     check_nonneg("trainer.subsolution.ridge", s.ridge)
     check_positive("trainer.subsolution.qp_dual_start", s.qp_dual_start)
+    po = t.posterior
+    check_int_at_least("trainer.posterior.max_lag", po.max_lag, 1)
+    for k in ("noise_cell", "outside_ramp"):
+        check_positive(f"trainer.posterior.{k}", getattr(po, k))
+    check_nonneg("trainer.posterior.noise_shrink", po.noise_shrink)
     for k in ("fit_steps", "fit_batch"):
         check_int_at_least(f"trainer.distill.{k}", getattr(d, k), 1)
     check_positive("trainer.distill.lr", d.lr)

@@ -141,6 +141,20 @@ class BlockTridiag(eqx.Module):
         live = (jnp.arange(nb * b) < self.n).reshape(nb, b)
         return jnp.sum(jnp.where(live, jnp.diagonal(self.diag, axis1=1, axis2=2), 0.0))
 
+    def entries(self, r: Int[Array, "..."], c: Int[Array, "..."]) -> Float[Array, "..."]:
+        """``H[r, c]`` for index arrays of one shape, each pair in the same or neighbouring blocks
+        (the only entries this storage holds; others read as 0). Indices must be ``< n``."""
+        b = self.b
+        br, bc = r // b, c // b
+        lo, hi = jnp.minimum(br, bc), jnp.maximum(br, bc)
+        d = self.diag[br, r % b, c % b]
+        if self.nb == 1:
+            return d
+        # sub[k] = H[block k + 1, block k]: the row index lies in the lower block
+        rr, cc = jnp.where(br > bc, r, c), jnp.where(br > bc, c, r)
+        s = self.sub[jnp.clip(lo, 0, self.nb - 2), rr % b, cc % b]
+        return jnp.where(br == bc, d, jnp.where(hi - lo == 1, s, 0.0))
+
     def cholesky(self) -> BlockTridiagCholesky:
         """``H = L L^T`` with ``L`` block lower bidiagonal: ``nb`` dense steps of ``b^3``."""
 
@@ -194,3 +208,39 @@ class BlockTridiagCholesky(eqx.Module):
 
         _, xs = jax.lax.scan(bwd, xl, (self.diag[:-1], self.sub, y[:-1]), reverse=True)
         return jnp.concatenate([xs, xl[None]]).reshape(-1)[: self.n]
+
+    def selected_inverse(self) -> BlockTridiag:
+        """The block-tridiagonal part of ``H^{-1}`` (its diagonal and first off-diagonal blocks).
+
+        Every entry ``(H^{-1})[r, c]`` with ``r`` and ``c`` in the same or neighbouring blocks, which
+        is every pair of columns one grid stencil touches, from one backward sweep of ``nb`` dense
+        ``b^3`` steps (Takahashi's recursion). With ``G_i = L[i+1, i] L_ii^{-1}``:
+
+            Sigma[i+1, i] = -Sigma[i+1, i+1] G_i,
+            Sigma[i, i]   = (L_ii L_ii^T)^{-1} + G_i^T Sigma[i+1, i+1] G_i,
+
+        starting from ``Sigma[nb-1, nb-1] = (L L^T)^{-1}`` of the last block. ``O(n b^2)`` work and
+        ``2 n b`` numbers, where the dense inverse needs ``n^3`` and ``n^2``."""
+        nb, b = self.diag.shape[:2]
+        eye = jnp.eye(b, dtype=self.diag.dtype)
+        tri = jax.scipy.linalg.solve_triangular
+
+        def block_inv(Lii):
+            Li = tri(Lii, eye, lower=True)  # L_ii^{-1}
+            return Li.T @ Li
+
+        last = block_inv(self.diag[-1])
+        if nb == 1:
+            return BlockTridiag(last[None], jnp.zeros((0, b, b), self.diag.dtype), self.n)
+
+        def body(S_next, blk):
+            Lii, Ci = blk  # Ci = L[i+1, i]
+            G = tri(Lii, Ci.T, lower=True, trans=1).T  # C_i L_ii^{-1}: solves L_ii^T G^T = C_i^T
+            sub = -S_next @ G
+            Sii = block_inv(Lii) + G.T @ S_next @ G
+            return Sii, (Sii, sub)
+
+        _, (Sd, Ss) = jax.lax.scan(body, last, (self.diag[:-1], self.sub), reverse=True)
+        diag = jnp.concatenate([Sd, last[None]])
+        diag = 0.5 * (diag + jnp.swapaxes(diag, 1, 2))
+        return BlockTridiag(diag, Ss, self.n)

@@ -185,3 +185,59 @@ def _bspline_node_lines(model, radius: float):
         out.append(phys[np.abs(phys) <= radius])
     return tuple(out)
 
+
+
+@eqx.filter_jit
+def _std_on(prim, S):
+    return prim.value(S), prim.value_std(S)
+
+
+def uncertainty_figure(prim, out_dir, eval_radius=5.0, reference=None) -> Path | None:
+    """``uncertainty.png`` for a primitive with a posterior (2-D states), else None: sigma_V over the
+    evaluation disc, and, given the exact ``reference`` (``hjb_jax.reference.choice.Reference``),
+    |V - V_ref| on the same colour scale and the reliability curve: the observed fraction of
+    states with ``|V - V_ref| <= k sigma_V`` against k, beside a Gaussian's ``erf(k / sqrt 2)``."""
+    if prim.posterior is None or int(prim.robot.state_dim) != 2:
+        return None
+    from math import erf, sqrt
+
+    plt = _plt()
+    X, Y, P = _grid(eval_radius, 121)
+    outside = np.asarray(prim.shape.sdf(jnp.asarray(P))) > 0
+    V, sd = (np.asarray(a) for a in _std_on(prim, jnp.asarray(P)))
+    panels = 1 if reference is None else 3
+    fig, axs = plt.subplots(1, panels, figsize=(5.5 * panels, 5), squeeze=False)
+    axs = axs[0]
+    disc = (X**2 + Y**2 <= eval_radius**2).ravel() & outside
+    show = np.where(disc, sd, np.nan).reshape(X.shape)
+    vmax = float(np.nanquantile(show, 0.99))
+    cs = axs[0].contourf(X, Y, show, levels=np.linspace(0, vmax, 21), extend="max")
+    fig.colorbar(cs, ax=axs[0])
+    axs[0].set_title("sigma_V (posterior std of V)")
+    if reference is not None:
+        grid, Vr, _ = reference.on_grid(prim.shape, eval_radius)
+        Vg, sg = (np.asarray(a) for a in _std_on(prim, jnp.asarray(grid)))
+        err = np.abs(Vg - np.asarray(Vr))
+        g = np.asarray(grid)
+        sc = axs[1].scatter(g[:, 0], g[:, 1], c=np.minimum(err, vmax), s=3, vmin=0, vmax=vmax)
+        fig.colorbar(sc, ax=axs[1])
+        axs[1].set_title(f"|V - V_ref| ({reference.name})")
+        axs[1].set_aspect("equal")
+        ks = np.linspace(0, 4, 81)
+        axs[2].plot(ks, [np.mean(err <= k * sg) for k in ks], "b-", label="observed")
+        axs[2].plot(ks, [erf(k / sqrt(2)) for k in ks], "k--", label="Gaussian")
+        for k in (1, 2):
+            axs[2].axvline(k, color="0.8", lw=0.5)
+        axs[2].set_xlabel("k")
+        axs[2].set_ylabel("fraction with |V - V_ref| <= k sigma_V")
+        axs[2].set_ylim(0, 1.02)
+        axs[2].legend(loc="lower right")
+        axs[2].set_title("reliability")
+    for ax in axs[: 2 if reference is not None else 1]:
+        _draw_element(ax, prim.shape)
+        ax.set_aspect("equal")
+    fig.tight_layout()
+    path = Path(out_dir) / "uncertainty.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -25,6 +25,8 @@ import numpy as np
 from hjb_jax.element import geometry
 from hjb_jax.element.cost import Cost
 from hjb_jax.element.robots import Robot, SingleIntegrator, robot_from_dict, robot_to_dict
+from hjb_jax.learn.posterior import CellCovariance, Posterior
+from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.bspline import BSplineModel, Warp
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
@@ -48,6 +50,8 @@ class Primitive(eqx.Module):
         kind: ``"goal"`` or ``"obstacle"`` or ``"element"`` (static metadata).
         robot: the robot it was trained for (``hjb_jax.element.robots``; the single integrator
             by default): the state ``x`` is that robot's relative state, (N, robot.state_dim).
+        posterior: the error bars of ``hjb_jax.learn.posterior`` (``value_std``, ``policy_std``),
+            or None (a model without linear heads, or a primitive trained without one).
     """
 
     model: eqx.Module
@@ -59,6 +63,7 @@ class Primitive(eqx.Module):
     u_max: jax.Array
     kind: str = eqx.field(static=True, default="element")
     robot: Robot = eqx.field(default_factory=SingleIntegrator)
+    posterior: Posterior | None = None
 
     def value(self, x):
         """V: (N, n) -> (N,) (``n = robot.state_dim``)."""
@@ -71,6 +76,21 @@ class Primitive(eqx.Module):
     def grad_value(self, x):
         """grad V: (N, n) -> (N, n)."""
         return self.model.grad_value(x)
+
+    def _posterior(self) -> Posterior:
+        if self.posterior is None:
+            raise ValueError("this primitive has no posterior (trained with trainer.posterior.enabled=false, "
+                             "by a rule other than maximal_subsolution, or before posteriors existed): "
+                             "retrain it to get value_std and policy_std")
+        return self.posterior
+
+    def value_std(self, x):
+        """sigma_V: (N, n) -> (N,), > 0 and finite, wide outside the training disc."""
+        return self._posterior().value_std(self.model, x)
+
+    def policy_std(self, x):
+        """Per-input std of u*: (N, n) -> (N, m), in the element frame."""
+        return self._posterior().policy_std(self.model, x)
 
     def in_domain(self, x):
         """(N, n) -> (N,) bool: the relative position inside the training disc."""
@@ -131,6 +151,8 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
     directory.mkdir(parents=True, exist_ok=True)
     arrays = array_leaves(prim.model)
     write_arrays(directory / "model", arrays, digits=3)
+    if prim.posterior is not None:
+        write_arrays(directory / "posterior", array_leaves(prim.posterior), digits=3)
     meta = {
         "format_version": FORMAT_VERSION,
         "kind": prim.kind,
@@ -143,12 +165,59 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
         "u_max": float(prim.u_max),
         "model": model_spec(prim.model),
         "robot": robot_to_dict(prim.robot),
+        "posterior": None if prim.posterior is None else posterior_spec(prim.posterior),
         "n_leaves": len(arrays),
         "config": config or {},
         "metrics": metrics or {},
     }
     write_json(directory / "primitive.json", json.dumps(meta, indent=2))
     return directory
+
+
+def _cov_spec(cov) -> dict[str, Any]:
+    if isinstance(cov, CellCovariance):
+        return {"storage": "cells", "n": int(cov.blocks.shape[0]), "stencil": list(cov.stencil)}
+    if isinstance(cov, BlockTridiag):
+        return {"storage": "banded", "n": int(cov.n), "b": int(cov.b)}
+    return {"storage": "dense", "n": int(cov.shape[0])}
+
+
+def posterior_spec(post: Posterior) -> dict[str, Any]:
+    """JSON description of a posterior's storage, enough to rebuild its skeleton."""
+    return {"critic": _cov_spec(post.critic), "actor": [_cov_spec(c) for c in post.actor],
+            "n_leaves": len(array_leaves(post))}
+
+
+def _cov_skeleton(spec: dict[str, Any]):
+    if spec["storage"] == "cells":
+        k = len(spec["stencil"])
+        return CellCovariance(jnp.zeros((int(spec["n"]), k, k), jnp.float32), tuple(int(o) for o in spec["stencil"]))
+    if spec["storage"] == "banded":
+        return BlockTridiag.zeros(int(spec["n"]), int(spec["b"]))
+    if spec["storage"] == "dense":
+        return jnp.zeros((int(spec["n"]), int(spec["n"])), jnp.float32)
+    raise PrimitiveLoadError(f"posterior storage must be cells, banded or dense (got {spec['storage']!r})")
+
+
+def _posterior_skeleton(spec: dict[str, Any]) -> Posterior:
+    z = jnp.zeros((), jnp.float32)
+    n = int(spec["critic"]["n"])
+    return Posterior(critic=_cov_skeleton(spec["critic"]), actor=tuple(_cov_skeleton(a) for a in spec["actor"]),
+                     gap=jnp.zeros(n, jnp.float32), value_scale=z, policy_scale=z, domain_radius=z,
+                     outside_ramp=z, noise_rms=z, tau=z)
+
+
+def _load_posterior(d: Path, spec: dict[str, Any] | None) -> Posterior | None:
+    if spec is None:
+        return None
+    skel = _posterior_skeleton(spec)
+    like = array_leaves(skel)
+    if len(like) != spec["n_leaves"]:
+        raise PrimitiveLoadError(f"{d}: posterior has {spec['n_leaves']} arrays, expected {len(like)}")
+    new = read_arrays(d / "posterior", like, digits=3)
+    if not all(bool(np.all(np.isfinite(a))) for a in new):
+        raise PrimitiveLoadError(f"{d}: the posterior checkpoint holds NaN or inf entries")
+    return fill_leaves(skel, new, str(d / "posterior"))
 
 
 class PrimitiveLoadError(ValueError):
@@ -217,7 +286,8 @@ def load_primitive(directory, robot: Robot | None = None) -> Primitive:
         return Primitive(model=model, shape=shape, velocity=jnp.asarray(meta["velocity"], jnp.float32),
                          cost=Cost(c["q"], c["R"], c["u_c"]), discount=jnp.float32(meta["discount"]),
                          domain_radius=jnp.float32(meta["domain_radius"]),
-                         u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"), robot=rob)
+                         u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"), robot=rob,
+                         posterior=_load_posterior(d, meta.get("posterior")))
     except PrimitiveLoadError:
         raise
     except (KeyError, TypeError) as e:

@@ -58,7 +58,7 @@ def _composer(cfg: ComposeConfig, scene, specs):
 
     return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
                          domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
-                         deadlock=cfg.deadlock)
+                         deadlock=cfg.deadlock, risk_kappa=float(cfg.risk.kappa), risk_mode=cfg.risk.mode)
 
 
 def _resolve(cfg: ComposeConfig, name: str) -> str:
@@ -233,7 +233,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
     if cfg.controller in ("learned", "exact"):
         metrics.update({"p": float(cfg.p), "c": float(cfg.c), "V_min": float(cfg.V_min),
                         "clearance": None if cfg.clearance is None else float(cfg.clearance),
-                        "deadlock": cfg.deadlock,
+                        "deadlock": cfg.deadlock, "risk": {"kappa": float(cfg.risk.kappa), "mode": cfg.risk.mode},
                         "V_min_per_primitive": [float(g.V_min) for g in controller.groups],
                         "domain_margin": float(cfg.domain_margin), "pullback": float(cfg.pullback)})
     else:

@@ -47,6 +47,8 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         grid, Vr, ur = reference.on_grid(prim.shape, eval_radius)
         m = _grid_metrics(prim.model, prim.shape, grid, Vr, ur)
         out.update({k: float(v) for k, v in m.items()})
+        if prim.posterior is not None:
+            out.update({k: float(v) for k, v in _calibration(prim, grid, Vr, ur).items()})
         out["reference"] = reference.name
         out["eval_points"] = int(grid.shape[0])
         out["band_points"] = int(out["band_points"])
@@ -66,6 +68,16 @@ def _grid_metrics(model, shape, grid, Vr, ur):
     out["value_min"] = jnp.min(V)
     out["value_max_deficit"] = jnp.max(Vr - V) / jnp.max(Vr)  # the largest undershoot, relative to max V
     return out
+
+
+@eqx.filter_jit
+def _calibration(prim, grid, Vr, ur):
+    """How well ``sigma_V`` and ``sigma_u`` describe the errors against the reference: coverage of
+    ``|err| <= k sigma`` for k = 1, 2, 3 and the Spearman rank correlation of sigma with |err|."""
+    from hjb_jax.learn.posterior import calibration
+
+    V, u = prim.model.value_policy(grid)
+    return calibration(jnp.abs(V - Vr), prim.value_std(grid), jnp.abs(u - ur), prim.policy_std(grid))
 
 
 def _robot_metrics(prim: Primitive, reference: Reference, eval_radius: float) -> dict:
@@ -228,6 +240,47 @@ def make_primitive(built: C.Built, model) -> Primitive:
                      u_max=jnp.float32(built.u_max), kind=built.role, robot=built.env.robot)
 
 
+@eqx.filter_jit
+def _exploration(env, key, n_envs: int, n_steps: int):
+    """``n_envs x n_steps`` exploration transitions, leading shape ``(n_steps, n_envs)``: one compiled
+    program serves the last epoch's batch and the held-out one (same shapes)."""
+    return envlib.rollout_explore(env, key, n_envs, n_steps)
+
+
+def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict):
+    """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``), or None.
+
+    The training transitions are those of the last epoch, drawn again from its key (the
+    maximal subsolution of that epoch is the trained head); the held-out episodes, as many, come
+    from a key no epoch uses. ``info`` receives the timing and the noise model's figures."""
+    import warnings
+
+    from hjb_jax.learn.posterior import fit_posterior
+    from hjb_jax.learn.subsolution import midpoints
+    from hjb_jax.models.base import LinearHeads
+
+    t, ps = cfg.trainer, cfg.trainer.posterior
+    if not ps.enabled or t.rule != "maximal_subsolution" or not isinstance(model, LinearHeads):
+        return None
+    if int(built.env.robot.state_dim) > 2:
+        warnings.warn(f"trainer.posterior: not built for robot {built.env.robot.name!r} (state dimension "
+                      f"{int(built.env.robot.state_dim)}: the banded covariance is built for 2-D states only); "
+                      "the primitive has no value_std", stacklevel=3)
+        info["posterior"] = "not built (state dimension > 2)"
+        return None
+    t0 = time.perf_counter()
+    key = jax.random.split(jax.random.PRNGKey(cfg.seed), t.epochs)[-1]
+    tr = envlib.flatten(_exploration(built.env, key, t.n_envs, t.n_steps))
+    held = _exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+    if t.subsolution.midpoint:
+        tr = midpoints(tr)
+    post = fit_posterior(model, tr, held, built.task, ps, built.env.domain_radius)
+    jax.block_until_ready(post)
+    info.update({"posterior": "laplace+gap", "posterior_seconds": time.perf_counter() - t0,
+                 "posterior_tau": float(post.tau), "posterior_noise_rms": float(post.noise_rms)})
+    return post
+
+
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
             t_start: float) -> dict:
     """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json.
@@ -236,8 +289,13 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     """
     jax.block_until_ready(model)
     prim = make_primitive(built, model)
+    post_info = {}
+    post = _posterior(cfg, built, model, post_info)
+    if post is not None:
+        prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
                                  jax.random.PRNGKey(cfg.seed + 10_007))
+    metrics.update(post_info)
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
@@ -277,6 +335,8 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
         from hjb_jax.plotting import primitive as plotting
 
         plotting.primitive_figures(prim, out, eval_radius=built.eval_radius)
+        ref = built.reference if built.reference is not None and built.reference.robot is None else None
+        plotting.uncertainty_figure(prim, out, eval_radius=built.eval_radius, reference=ref)
     metrics["wall_seconds"] = time.perf_counter() - t_start
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

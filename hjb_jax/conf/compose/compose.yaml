@@ -18,6 +18,9 @@ c: 1.0
 V_min: 0.6        # safe set V >= V_min^(1/p) (learned composer)
 deadlock: none    # none | tangent: turn the goal input along a binding row that holds the agent from the goal
 clearance: null   # metres from the agent's centre (its radius + a margin): each obstacle primitive's level instead of V_min
+risk:             # risk-aware rows from the primitives' posteriors (trainer.posterior)
+  kappa: 0.0      # 0: off; > 0: tighten each obstacle's row by kappa standard deviations
+  mode: margin    # margin: V_min + kappa sigma_V | chance: the row's own Gaussian, read at the goal's input
 domain_margin: 1.0   # obstacles are trusted to domain_radius - domain_margin
 pullback: 0.6      # the goal state is pulled onto this fraction of its domain
 oracle_margin: 0.05
