@@ -15,6 +15,8 @@ process (ratios are the comparable figures on a shared machine):
 - ``bench_compose.py``: composer step p50/p99 with 8 obstacles, GP and B-spline primitives
   in one process (and again with ``--sync-dispatch``); closed-loop street-crossing
   episodes/s over 100 vmapped seeds;
+- ``bench_posterior.py``: the posterior's cost against the training time (compiled once and
+  again compiled), and the composer step with risk rows on against ``risk.kappa = 0``;
 - ``bench_scaling.py``: GP training step and prediction against base points; B-spline
   fit time and peak memory against weights (one process per size).
 
@@ -70,6 +72,7 @@ def scripts(quick: bool) -> dict[str, list[str]]:
         "compose": ["bench_compose.py", "--out", str(OUT / "bench_compose.json")] + (["--n", "300"] if q else []),
         "compose_sync": ["bench_compose.py", "--sync-dispatch", "--episodes", "0",
                          "--out", str(OUT / "bench_compose_sync.json")] + (["--n", "300"] if q else []),
+        "posterior": ["bench_posterior.py", "--json", str(OUT / "bench_posterior.json")] + (["--quick"] if q else []),
         "scaling": ["bench_scaling.py", "--json", str(OUT / "bench_scaling.json"), "--transitions", "3000"]
         + (["--quick"] if q else []),
     }
@@ -193,6 +196,16 @@ def table(m: dict, seconds: dict) -> str:
             if cl:
                 L.append(f"| closed loop, {k}: street-crossing episodes/s ({cl['episodes']} vmapped seeds x "
                          f"{cl['steps_per_episode']} steps) | {cl['episodes_per_s']:,.0f} | | | |")
+    po = _load("posterior")
+    if po:
+        for r in po["training"]:
+            L.append(f"| posterior after training, {r['element']} (default trainer): its time vs the training time, "
+                     f"compile included / compiled | {r['posterior_seconds']:.1f} / {r['posterior_warm_seconds']:.1f} s "
+                     f"| {r['train_seconds']:.1f} s | {r['ratio_cold']:.2f}x / {r['ratio_warm']:.2f}x | <= 0.3x |")
+        cs = po["compose"]
+        L.append(f"| composer step with risk rows ({cs['obstacles']} obstacles), margin / chance vs kappa = 0 | "
+                 f"{cs['step_us']['margin']:.0f} / {cs['step_us']['chance']:.0f} us | {cs['step_us']['kappa0']:.0f} us | "
+                 f"{cs['ratio']['margin']:.2f}x / {cs['ratio']['chance']:.2f}x | <= 1.5x |")
     sc = _load("scaling")
     if sc and sc.get("rows"):
         rows = sc["rows"]
