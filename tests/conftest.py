@@ -19,7 +19,8 @@ os.environ.pop("HJB_JAX_CACHE", None)
 
 @pytest.fixture(scope="session")
 def small_cfg():
-    """The default GP with half the default data (20,000 transitions): CI-sized."""
+    """The default GP with half the default data (20,000 transitions): CI-sized, without the
+    posterior (tests/test_posterior.py trains its own with one)."""
     from hjb_jax import config as C
 
     def make(**over):
@@ -28,6 +29,7 @@ def small_cfg():
         cfg.trainer.n_steps = 50
         cfg.progress = False
         cfg.figures = False
+        cfg.trainer.posterior.enabled = False
         for k, v in over.items():
             C.set_path(cfg, k, v)
         return cfg

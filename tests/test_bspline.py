@@ -185,7 +185,7 @@ def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
     from hjb_jax.runs.pipeline import run
 
     cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "model.refine=1",
-                           "progress=false", "figures=false"])
+                           "progress=false", "trainer.posterior.enabled=false", "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "exact_static" and m["qp_converged"] == 1.0
     assert m["value_rel_rmse"] <= 0.06, m
@@ -208,7 +208,7 @@ def test_thin_data_is_warned_and_recorded(tmp_path):
 
     cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "trainer.n_envs=20", "trainer.n_steps=20",
                            "trainer.subsolution.qp_iters=5", "trainer.subsolution.actor_iters=1", "progress=false",
-                           "figures=false", "reference=none"])
+                           "trainer.posterior.enabled=false", "figures=false", "reference=none"])
     with pytest.warns(UserWarning, match="basis functions are touched by fewer than 10 visited states"):
         m = run(cfg, tmp_path, resolved=d)
     assert m["thin_basis"] > 0.05 * m["touched_basis"] > 0
@@ -223,7 +223,7 @@ def test_more_contacts_than_the_qp_keeps_warn_with_the_count(tmp_path):
     cfg, d = train_config(["model=bspline", "model.knot_spacing=0.5", "model.refine=1", "trainer.n_envs=40",
                            "trainer.n_steps=20", "trainer.subsolution.qp_iters=5", "trainer.subsolution.max_contacts=1",
                            "trainer.subsolution.n_positivity=50", "env.near_fraction=1.0", "progress=false",
-                           "figures=false", "reference=none"])
+                           "trainer.posterior.enabled=false", "figures=false", "reference=none"])
     with pytest.warns(UserWarning, match=r"contact transitions in an epoch, but trainer.subsolution.max_contacts is 1"):
         m = run(cfg, tmp_path, resolved=d)
     assert m["contacts"] > 1
@@ -309,7 +309,8 @@ def test_seed_sweep_meets_the_issue_bars(tmp_path, case, over, bar, deficit):
 
     rows = []
     for seed in range(10):
-        cfg, d = train_config(["model=bspline", f"seed={seed}", "progress=false", "figures=false"] + over)
+        cfg, d = train_config(["model=bspline", f"seed={seed}", "progress=false", "figures=false",
+                               "trainer.posterior.enabled=false"] + over)
         rows.append(run(cfg, tmp_path / f"{case}-{seed}", resolved=d))
     rmse = [r["value_rel_rmse"] for r in rows]
     assert max(rmse) <= bar, rmse
@@ -329,7 +330,7 @@ def test_working_set_run_records_its_rounds_and_warns_when_capped(tmp_path):
 
     cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "model.refine=1",
                            "trainer.subsolution.working_set=3000", "trainer.subsolution.working_rounds=1",
-                           "progress=false", "figures=false"])
+                           "progress=false", "trainer.posterior.enabled=false", "figures=false"])
     with pytest.warns(UserWarning, match="stopped short"):
         m = run(cfg, tmp_path, resolved=d)
     assert m["qp_rounds"] == 1.0 and m["qp_converged"] == 0.0 and m["qp_primal"] > 1e-5, m

@@ -291,7 +291,7 @@ def test_learned_speed_family_against_eq9_at_three_speeds(tmp_path):
     members = []
     for s in (0.4, 0.8):
         cfg, d = train_config(["element=circle", "element.radius=0.3", f"element.velocity=[{s},0.0]", "discount=0",
-                               "progress=false", "figures=false"])
+                               "progress=false", "trainer.posterior.enabled=false", "figures=false"])
         run(cfg, tmp_path / f"p{s}", resolved=d)
         members.append(load_primitive(tmp_path / f"p{s}"))
     fam = speed_family(members)

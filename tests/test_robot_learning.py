@@ -193,7 +193,7 @@ def test_small_robot_run_meets_its_bar_and_round_trips(tmp_path, robot, over, ba
     from hjb_jax.reference.choice import choose_reference
     from hjb_jax.runs.pipeline import _robot_metrics, run
 
-    cfg, d = train_config([f"robot={robot}", "progress=false", *over])
+    cfg, d = train_config([f"robot={robot}", "progress=false", "trainer.posterior.enabled=false", *over])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "grid_nd" and m["robot"] == robot and m["qp_converged"] == 1.0
     assert m["value_rel_rmse"] <= bar[0], m
@@ -217,6 +217,7 @@ def test_tiny_unicycle_run_learns_the_heading(tmp_path):
     from hjb_jax.runs.pipeline import run
 
     cfg, d = train_config(["robot=unicycle", "progress=false", "trainer.n_envs=500", "model.knot_spacing=0.7",
+                           "trainer.posterior.enabled=false",
                            "model.heading_spacing=0.8"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "grid_nd" and m["state_dim"] == 3 and m["qp_converged"] == 1.0
@@ -234,6 +235,7 @@ def test_tiny_double_integrator_run_heads_for_the_element(tmp_path):
     from hjb_jax.runs.pipeline import run
 
     cfg, d = train_config(["robot=double_integrator", "progress=false", "trainer.n_envs=500",
+                           "trainer.posterior.enabled=false",
                            "model.knot_spacing=1.0", "model.speed_spacing=1.0", "reference=none", "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "none" and m["qp_converged"] == 1.0

@@ -310,6 +310,20 @@ def _fit_jit(model, tr, held, task, settings: tuple, radius: float):
     return _fit64(model, tr, held, task, PosteriorSettings(*settings), radius)
 
 
+def _critic_information(model, tr, task, noise, contact_noise, s0):
+    """``(Lambda_V, eta, J)`` of transitions ``tr`` (flat): the prior, the ``A_critic`` rows with
+    noise ``noise`` (N,), the contact rows with ``contact_noise``; ``eta = H^T N^-1 y`` with
+    ``y = A_actor - C`` at the fitted ``u*`` (the measurement of ``h . w``); ``J`` the feature rows."""
+    J = model.critic_rows(tr.x)
+    Hc = combine(model.critic_directional_rows(tr.x, tr.xdot), J, 1.0, -task.discount)
+    n = model.critic_weights().shape[0]
+    info = information_update(_prior_information(n, s0, _band(Hc)), Hc, noise)
+    Jc = model.critic_rows(tr.x_next).scale(tr.terminated.astype(noise.dtype))
+    info = information_update(info, Jc, contact_noise * jnp.ones(Jc.m, noise.dtype))
+    y = task.cost.quad(tr.u, model.policy(tr.x)) - tr.cost
+    return info, Hc.rmatvec(y / noise), J
+
+
 def _fit64(model, tr, held, task, s, radius):
     T, E = held.x.shape[:2]
     flat = jax.tree.map(lambda a: a.reshape((T * E,) + a.shape[2:]), held)
@@ -326,16 +340,9 @@ def _fit64(model, tr, held, task, s, radius):
     noise = tau * local_noise(flat.x, r2, tr.x, radius, s.noise_cell, s.noise_shrink)
 
     # critic: information, its factor, the selected inverse and the linear-Gaussian mean
-    J = model.critic_rows(tr.x)
-    Hc = combine(model.critic_directional_rows(tr.x, tr.xdot), J, 1.0, -task.discount)
+    info, eta, J = _critic_information(model, tr, task, noise, tau * sc2, s0)
     n = model.critic_weights().shape[0]
-    b = _band(Hc)
-    info = information_update(_prior_information(n, s0, b), Hc, noise)
-    Jc = model.critic_rows(tr.x_next).scale(tr.terminated.astype(r2.dtype))
-    info = information_update(info, Jc, tau * sc2 * jnp.ones(Jc.m, r2.dtype))
     us = model.policy(tr.x)
-    y = task.cost.quad(tr.u, us) - tr.cost  # A_actor - C = h . w for the true head
-    eta = Hc.rmatvec(y / noise)
     # actor: the Gauss-Newton rows of A_actor in each input's column of the head (the cross-input
     # blocks are dropped: their weights g_0 g_1 average out over uniform exploration inputs)
     g = (us - tr.u) @ task.cost.R.T  # d A_actor / d u*
