@@ -187,22 +187,15 @@ def information_update(info, rows, noise_var):
     """``info + rows^T diag(1 / noise_var) rows``: one batch of a sequential (Kalman,
     information-form) update. ``info`` is a :class:`BlockTridiag` or a dense matrix matching
     ``rows.normal``; returns the same kind."""
-    H = rows.normal(1.0 / noise_var)
     if isinstance(info, BlockTridiag):
-        if not isinstance(H, BlockTridiag):
+        if _band(rows) is None:
             raise TypeError("information_update: banded information needs rows on a grid stencil")
-        if H.diag.shape != info.diag.shape:
-            H = _rebanded(rows, noise_var, info.b)
-        return info + H
-    return info + H
-
-
-def _rebanded(rows, noise_var, b):
-    return rows.gram_banded(1.0 / noise_var, b)
+        return info + rows.gram_banded(1.0 / noise_var, info.b)
+    return info + rows.normal(1.0 / noise_var)
 
 
 def _prior_information(n: int, scale, b: int | None):
-    """``I / scale^2`` in the storage ``rows.normal`` gives (blocks of ``b``, or dense)."""
+    """``I / scale^2``, block tridiagonal in blocks of ``b`` (a stencil's band), or dense (``b`` None)."""
     if b is not None:
         return BlockTridiag.zeros(n, b, scale.dtype).add_identity(1.0 / scale**2)
     return jnp.eye(n, dtype=scale.dtype) / scale**2
