@@ -20,7 +20,7 @@ import pytest
 
 from hjb_jax.compose import composer as Cm
 from hjb_jax.element.geometry import Rectangle
-from hjb_jax.learn.posterior import calibration, covariance, information_update, spearman
+from hjb_jax.learn.posterior import CellCovariance, calibration, covariance, information_update, spearman
 from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.rows import DenseRows, SparseRows
 from hjb_jax.primitive.core import load_primitive, save_primitive
@@ -61,12 +61,13 @@ def test_sequential_information_updates_equal_the_batch_kalman_posterior():
     ``information_update`` (dense and banded storage) against one covariance-form Kalman filter
     run batch by batch and against the closed form on the union."""
     rng = np.random.default_rng(1)
-    n, k, s0 = 30, 4, 2.0
+    n, s0 = 30, 2.0
+    stencil = (0, 1, 5, 6)  # a 2-D grid stencil with rows of 5 nodes: band 6
+    k = len(stencil)
     batches = []
     for _ in range(3):
         M = 50
-        idx = np.stack([rng.choice(np.arange(max(0, c - 6), min(n, c + 6)), k, replace=False)
-                        for c in rng.integers(0, n, M)])
+        idx = rng.integers(0, n - 6, M)[:, None] + np.asarray(stencil)[None]
         batches.append((idx, rng.normal(size=(M, k)), rng.normal(size=M), 0.1 + rng.random(M)))
     with jax.enable_x64(True):
         dense = jnp.eye(n) / s0**2
@@ -74,9 +75,9 @@ def test_sequential_information_updates_equal_the_batch_kalman_posterior():
         eta = jnp.zeros(n)
         P, x = s0**2 * np.eye(n), np.zeros(n)
         for idx, val, y, nv in batches:
-            rows = SparseRows(jnp.asarray(idx), jnp.asarray(val), n)
+            rows = SparseRows(jnp.asarray(idx), jnp.asarray(val), n, stencil)
             dense = information_update(dense, DenseRows(rows.dense()), jnp.asarray(nv))
-            banded = banded + BlockTridiag.from_dense(rows.gram(1.0 / jnp.asarray(nv)), 12)
+            banded = information_update(banded, rows, jnp.asarray(nv))
             eta = eta + rows.rmatvec(jnp.asarray(y / nv))
             H = np.asarray(rows.dense())
             x, P = _kalman(P, x, H, y, nv)
@@ -86,7 +87,10 @@ def test_sequential_information_updates_equal_the_batch_kalman_posterior():
         r, c = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
         held = np.abs(r // 12 - c // 12) <= 1
         Eb = np.asarray(Sb.entries(jnp.asarray(r), jnp.asarray(c)))
+        # the per-cell storage a primitive keeps reads the same quadratic forms
+        q_cells = np.asarray(CellCovariance.from_banded(Sb, stencil).quad(rows))
     np.testing.assert_allclose(cov, P, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(q_cells, np.einsum("ni,ij,nj->n", H, P, H), rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(mean, x, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(Eb[held], P[held], rtol=1e-8, atol=1e-10)
     # and the closed-form batch posterior on the union of the data
@@ -186,6 +190,11 @@ def test_kappa_zero_is_todays_composer_and_margin_is_a_raised_level(trained):
         u1, i1 = step(zero, s, car)
         np.testing.assert_array_equal(np.asarray(u0), np.asarray(u1))
         np.testing.assert_array_equal(np.asarray(i0.rhs), np.asarray(i1.rhs))
+        if bool(i1.active[0]):  # kappa = 0 is Eq. (11) itself: the row from the primitive's own V and u*
+            V, us = prim.model.value_policy(jnp.asarray(s)[None])  # car at the origin, heading 0
+            a, b, _ = Cm.cbf_row(V, us, prim, jnp.ones(1), 1.0, 0.6)
+            np.testing.assert_allclose(np.asarray(i1.rhs), np.asarray(b), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(np.asarray(i1.G), np.asarray(a), rtol=1e-5, atol=1e-6)
         # margin: the same composer with V_min raised by kappa sigma_V at this state
         sv = float(prim.value_std(jnp.asarray(s)[None])[0])
         raised = _scene(prim, V_min=0.6 + kappa * sv, risk_kappa=0.0)
@@ -219,3 +228,21 @@ def test_risk_settings_are_checked():
     goal = exact_primitive(Rectangle(2.0, 2.0), kind="goal")
     with pytest.raises(ValueError, match="risk.mode"):
         Cm.make_composer([Cm.ElementSpec(goal, role="goal")], risk_mode="cvar")
+
+
+def test_a_gp_primitive_keeps_a_dense_posterior(tmp_path):
+    """The dense basis' path (the GP): dense covariances, finite positive stds that reach the prior
+    scale far outside, reloaded unchanged."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["model=gp", "trainer.n_envs=240", "progress=false", "figures=false"])
+    m = run(cfg, tmp_path, resolved=d)
+    prim = load_primitive(tmp_path)
+    n = prim.model.n_base
+    assert prim.posterior.critic.shape == (n, n) and all(a.shape == (n, n) for a in prim.posterior.actor)
+    assert 0.0 <= m["value_coverage_1"] <= m["value_coverage_2"] <= 1.0
+    pts = np.asarray([[3.0, 0.5], [-2.5, 2.0], [40.0, 0.0]], np.float32)
+    sv, su = np.asarray(prim.value_std(pts)), np.asarray(prim.policy_std(pts))
+    assert np.all(np.isfinite(sv)) and np.all(sv > 0) and np.all(np.isfinite(su)) and np.all(su > 0)
+    assert sv[2] >= float(prim.posterior.value_scale) > sv[0]

@@ -150,7 +150,7 @@ class Posterior(eqx.Module):
         on a ramp past the disc."""
         xin, ramp = self._inside(x)
         rows = model.critic_rows(xin)
-        q = jnp.maximum(_quad(self.critic, rows, 1, 0), 0.0) + rows.matvec(self.gap) ** 2
+        q = jnp.maximum(_quad(self.critic, rows), 0.0) + rows.matvec(self.gap) ** 2
         return q + ramp * self.value_scale**2
 
     def value_std(self, model: LinearHeads, x: Float[Array, "N d"]) -> Float[Array, " N"]:
@@ -161,26 +161,17 @@ class Posterior(eqx.Module):
         """Per-input std of ``u*(x)`` (the Laplace term, with the prior scale past the disc): (N, d) -> (N, m)."""
         xin, ramp = self._inside(x)
         rows = model.actor_rows(xin)
-        out = jnp.stack([_quad(cov, rows, 1, 0) for cov in self.actor], -1)
+        out = jnp.stack([_quad(cov, rows) for cov in self.actor], -1)
         return jnp.sqrt(jnp.maximum(out, 0.0) + ramp[:, None] * self.policy_scale**2)
 
 
-def _quad(cov, rows, m: int, c: int) -> Float[Array, " N"]:
-    """``r_i^T Sigma r_i`` for the rows ``r_i`` of a feature set, each feature ``j`` read as
-    column ``j m + c`` of ``Sigma`` (``m = 1``: the critic)."""
+def _quad(cov, rows) -> Float[Array, " N"]:
+    """``r_i^T Sigma r_i`` for each row ``r_i``: a :class:`CellCovariance` with rows on its stencil,
+    or a dense ``Sigma`` with dense rows."""
     if isinstance(cov, CellCovariance):
         return cov.quad(rows)
-    if isinstance(rows, SparseRows):
-        idx = rows.idx * m + c
-        if isinstance(cov, BlockTridiag):
-            E = cov.entries(idx[:, :, None], idx[:, None, :])
-        else:
-            E = cov[idx[:, :, None], idx[:, None, :]]
-        return jnp.einsum("nk,nkl,nl->n", rows.val, E, rows.val)
     a = rows.dense()
-    S = cov.dense() if isinstance(cov, BlockTridiag) else cov
-    S = S[c::m, c::m]
-    return jnp.einsum("ni,ij,nj->n", a, S, a)
+    return jnp.einsum("ni,ij,nj->n", a, cov, a)
 
 
 def information_update(info, rows, noise_var):
@@ -222,16 +213,15 @@ def _bins(x, radius, cell):
     return ij[..., 0] * nb + ij[..., 1], nb * nb
 
 
-def local_noise(x_held, r2, x_query, radius: float, cell: float, shrink: float):
-    """``s^2`` at ``x_query``: the mean square ``r2`` of the held-out residuals in its position
-    bin, shrunk toward the global mean by ``shrink`` pseudo-counts: (N,)."""
+def noise_table(x_held, r2, radius: float, cell: float, shrink: float):
+    """The local noise ``s^2``: a function of states (N, d) -> (N,) giving the mean square ``r2``
+    of the held-out residuals in each state's position bin, shrunk toward the global mean by
+    ``shrink`` pseudo-counts (the bin table is summed once)."""
     bh, nbins = _bins(x_held, radius, cell)
     sums = jnp.zeros(nbins, r2.dtype).at[bh].add(r2)
     counts = jnp.zeros(nbins, r2.dtype).at[bh].add(1.0)
-    g = jnp.mean(r2)
-    per_bin = (sums + shrink * g) / (counts + shrink)
-    bq, _ = _bins(x_query, radius, cell)
-    return per_bin[bq]
+    per_bin = (sums + shrink * jnp.mean(r2)) / (counts + shrink)
+    return lambda x: per_bin[_bins(x, radius, cell)[0]]
 
 
 def autocorrelation_time(z: Float[Array, "T E"], valid: Float[Array, "T E"], max_lag: int) -> Float[Array, ""]:
@@ -303,17 +293,18 @@ def _fit_jit(model, tr, held, task, settings: tuple, radius: float):
     return _fit64(model, tr, held, task, PosteriorSettings(*settings), radius)
 
 
-def _critic_information(model, tr, task, noise, contact_noise, s0):
+def _critic_information(model, tr, us, task, noise, contact_noise, s0):
     """``(Lambda_V, eta, J)`` of transitions ``tr`` (flat): the prior, the ``A_critic`` rows with
     noise ``noise`` (N,), the contact rows with ``contact_noise``; ``eta = H^T N^-1 y`` with
-    ``y = A_actor - C`` at the fitted ``u*`` (the measurement of ``h . w``); ``J`` the feature rows."""
+    ``y = A_actor - C`` at the fitted ``u* = us`` (the measurement of ``h . w``); ``J`` the
+    feature rows."""
     J = model.critic_rows(tr.x)
     Hc = combine(model.critic_directional_rows(tr.x, tr.xdot), J, 1.0, -task.discount)
     n = model.critic_weights().shape[0]
     info = information_update(_prior_information(n, s0, _band(Hc)), Hc, noise)
     Jc = model.critic_rows(tr.x_next).scale(tr.terminated.astype(noise.dtype))
     info = information_update(info, Jc, contact_noise * jnp.ones(Jc.m, noise.dtype))
-    y = task.cost.quad(tr.u, model.policy(tr.x)) - tr.cost
+    y = task.cost.quad(tr.u, us) - tr.cost
     return info, Hc.rmatvec(y / noise), J
 
 
@@ -322,31 +313,31 @@ def _fit64(model, tr, held, task, s, radius):
     flat = jax.tree.map(lambda a: a.reshape((T * E,) + a.shape[2:]), held)
     r_held = residual(model, flat, task)
     r2 = r_held**2
-    s2_held = local_noise(flat.x, r2, flat.x, radius, s.noise_cell, s.noise_shrink)
-    z = (r_held / jnp.sqrt(s2_held)).reshape(T, E)
+    s2 = noise_table(flat.x, r2, radius, s.noise_cell, s.noise_shrink)
+    z = (r_held / jnp.sqrt(s2(flat.x))).reshape(T, E)
     tau = jnp.maximum(autocorrelation_time(z, _episode_valid(held.terminated, held.truncated), s.max_lag), 1.0)
     # contact noise: V at held-out contact states (0 for the true V), floored at 1% of the scale
     Vc = model.value(flat.x_next)
     term = flat.terminated.astype(r2.dtype)
     s0 = jnp.maximum(jnp.max(jnp.abs(model.value(tr.x))), 1e-3)
     sc2 = jnp.maximum(jnp.sum(term * Vc**2) / jnp.maximum(jnp.sum(term), 1.0), (1e-2 * s0) ** 2)
-    noise = tau * local_noise(flat.x, r2, tr.x, radius, s.noise_cell, s.noise_shrink)
+    noise = tau * s2(tr.x)
 
-    # critic: information, its factor, the selected inverse and the linear-Gaussian mean
-    info, eta, J = _critic_information(model, tr, task, noise, tau * sc2, s0)
-    n = model.critic_weights().shape[0]
+    # critic: information, its factor, the selected inverse and the linear-Gaussian mean; actor: the
+    # Gauss-Newton rows of A_actor in each input's column of the head (the cross-input blocks are
+    # dropped: their weights g_0 g_1 average out over uniform exploration inputs)
     us = model.policy(tr.x)
-    # actor: the Gauss-Newton rows of A_actor in each input's column of the head (the cross-input
-    # blocks are dropped: their weights g_0 g_1 average out over uniform exploration inputs)
+    info, eta, J = _critic_information(model, tr, us, task, noise, tau * sc2, s0)
     g = (us - tr.u) @ task.cost.R.T  # d A_actor / d u*
     A = model.actor_rows(tr.x)
     na = model.actor_weights().shape[0]
     a0 = jnp.maximum(jnp.max(jnp.abs(us)), 1e-3)
-    m = us.shape[1]
-    if isinstance(info, BlockTridiag) and _band(A) is not None and A.n == n and A.band <= info.b:
+    W = (g**2 / noise[:, None]).T  # (m, N): each input's row weights
+    if isinstance(info, BlockTridiag):
+        if _band(A) is None or A.n != info.n or A.band > info.b:
+            raise ValueError("fit_posterior: a banded critic needs actor rows on the same stencil")
         # one batched factor and selected inverse for the critic and every input: a single
         # compiled sweep instead of m + 1
-        W = (g**2 / noise[:, None]).T  # (m, N)
         prior_a = _prior_information(na, a0, info.b)
         actor_info = jax.vmap(lambda w: prior_a + A.gram_banded(w, info.b))(W)
         stack = jax.tree.map(lambda c, a: jnp.concatenate([c[None], a]), info, actor_info)
@@ -354,13 +345,11 @@ def _fit64(model, tr, held, task, s, radius):
         covs = jax.vmap(lambda L: CellCovariance.from_banded(L.selected_inverse(), J.stencil))(chols)
         mu_ls = jax.tree.map(lambda a: a[0], chols).solve(eta)
         critic_cov = jax.tree.map(lambda a: a[0], covs)
-        actor = tuple(jax.tree.map(lambda a, c=c: a[c + 1], covs) for c in range(m))
+        actor = tuple(jax.tree.map(lambda a, c=c: a[c + 1], covs) for c in range(W.shape[0]))
     else:
         critic_cov, mu_ls = covariance(info), jnp.linalg.solve(info, eta)
-        ba = _band(A)
-        actor = tuple(covariance(information_update(_prior_information(na, a0, ba), A.scale(g[:, c]), noise))
-                      for c in range(m))
-        actor = tuple(CellCovariance.from_banded(a, A.stencil) if isinstance(a, BlockTridiag) else a for a in actor)
+        prior_a = _prior_information(na, a0, None)
+        actor = tuple(covariance(prior_a + A.gram(w)) for w in W)
     return Posterior(critic=critic_cov, actor=actor, gap=model.critic_weights() - mu_ls, value_scale=s0,
                      policy_scale=a0, domain_radius=jnp.asarray(radius), outside_ramp=jnp.asarray(s.outside_ramp),
                      noise_rms=jnp.sqrt(jnp.mean(r2)), tau=tau)
@@ -391,4 +380,4 @@ def calibration(v_err, v_std, u_err=None, u_std=None) -> dict:
 
 
 __all__ = ["CellCovariance", "Posterior", "PosteriorSettings", "autocorrelation_time", "calibration", "covariance",
-           "fit_posterior", "information_update", "local_noise", "residual", "spearman"]
+           "fit_posterior", "information_update", "noise_table", "residual", "spearman"]
