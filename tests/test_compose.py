@@ -514,6 +514,49 @@ def test_clearance_keeps_the_distance_in_closed_loop_and_is_validated(tmp_path):
         Cm.clearance_level(di, 0.3)
 
 
+def _shipped_compose_config(overrides: list[str]):
+    """``ComposeConfig`` composed from the shipped yamls exactly as ``hjb-compose OVERRIDES`` builds it."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from hjb_jax.cli import COMPOSE_CONF_DIR
+    from hjb_jax.cli.compose import _register
+    from hjb_jax.config.compose import ComposeConfig, scenario_from_dict
+    from hjb_jax.config.schema import from_dict
+
+    _register()
+    with initialize_config_dir(COMPOSE_CONF_DIR, version_base=None):
+        d = OmegaConf.to_container(compose("compose", overrides=overrides), resolve=True)
+    cfg = from_dict(ComposeConfig, {k: v for k, v in d.items() if k != "scenario"})
+    cfg.scenario = scenario_from_dict(d["scenario"])
+    return cfg
+
+
+def test_dense_traffic_scene_sets_its_own_clearance():
+    """``scenario=dense_traffic`` (2 m gaps) sets its own margin, ``clearance=0.2`` (0.1 m from the
+    agent's disc), while the paper's street keeps ``V_min=0.6`` and no clearance; the command line
+    still wins."""
+    street = _shipped_compose_config([])
+    assert street.clearance is None and street.V_min == 0.6
+    cfg = _shipped_compose_config(["scenario=dense_traffic"])
+    assert cfg.clearance == 0.2 and cfg.scenario.car_gap == 6.0 and cfg.scenario.cars_per_lane == 6
+    assert _shipped_compose_config(["scenario=dense_traffic", "clearance=null", "V_min=0.6"]).clearance is None
+
+
+@pytest.mark.slow
+def test_dense_traffic_crosses_with_exact_primitives_at_its_clearance(tmp_path):
+    """The shipped dense traffic with exact primitives (Eq. (9)), 32 seeds: 0 collisions, the disc
+    never nearer than 0.1 m to a car, and at least 30 reach the goal (measured 0.996 over 500
+    seeds; at ``V_min=0.6`` the agent waited for wider gaps and 0.898 did). About 80 s."""
+    from hjb_jax.runs.compose import run_compose as run
+
+    cfg = _shipped_compose_config(["scenario=dense_traffic", "controller=exact", "episodes=32", "figures=false",
+                                   "gif=false", "timing_calls=20", f"out_dir={tmp_path}"])
+    m = run(cfg)
+    assert m["collision_rate"] == 0.0 and m["min_clearance"] >= 0.1 - 1e-3, m
+    assert m["success_rate"] >= 30 / 32, m
+
+
 def test_symmetric_head_on_deadlock_is_resolved_by_the_tangent_rule():
     """A static disc exactly between the start and the goal (exact primitives, Eq. (8)): the goal
     term points through the disc's centre, so the CLF-CBF QP has an equilibrium on the safe set's
