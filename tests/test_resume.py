@@ -28,9 +28,14 @@ ARGS = ["model=mlp", "trainer=mlp_adam", "trainer.epochs=200", "trainer.n_envs=3
         "checkpoint_every=10", "progress=false", "figures=false", "reference=none"]
 
 
-def _train(out: Path, *extra: str, wait: bool = True):
+def _train(out: Path, *extra: str, wait: bool = True, cache: Path | None = None):
+    """``hjb-train ARGS`` into ``out``; with ``cache``, the CLI's opt-in compilation cache there
+    (``HJB_JAX_CACHE``), so that runs of the same programs after the first skip XLA's compiles."""
     cmd = [sys.executable, "-m", "hjb_jax.cli.train", *ARGS, f"out_dir={out}", *extra]
-    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "HJB_JAX_CACHE")}
+    if cache is not None:
+        env["HJB_JAX_CACHE"] = str(cache)
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     if wait:
         o, e = p.communicate(timeout=300)
         assert p.returncode == 0, e[-2000:]
@@ -46,8 +51,11 @@ def _history(d: Path):
 
 
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
-    full, killed = tmp_path / "full", tmp_path / "killed"
-    p = _train(killed, wait=False)
+    """The three runs share one compilation cache (the resumed and the uninterrupted run load the
+    killed run's programs instead of compiling them again: measured on one core, 101 s -> 67 s);
+    a cached program is the compiled program itself, so the comparison is unchanged."""
+    full, killed, cache = tmp_path / "full", tmp_path / "killed", tmp_path / "xla"
+    p = _train(killed, wait=False, cache=cache)
     marker = killed / "train_state" / "latest.json"
     deadline = time.time() + 240
     while not marker.exists() and time.time() < deadline and p.poll() is None:
@@ -58,8 +66,8 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert meta is not None, "no checkpoint appeared before the kill"
     assert meta["epoch"] < 200, "the run finished before it could be killed: the test would be vacuous"
     assert not (killed / "primitive.json").exists()
-    _train(killed, "resume=true")
-    _train(full)
+    _train(killed, "resume=true", cache=cache)
+    _train(full, cache=cache)
     a, b = _leaves(full), _leaves(killed)
     assert len(a) == len(b) > 0
     for x, y in zip(a, b):
