@@ -263,8 +263,13 @@ def test_noise_zero_is_the_noiseless_loop_and_noise_perturbs_what_it_names():
     comp = _exact_composer(scene, cfg, V_min=0.3)
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
     base = S.rollout_batch(scene, comp, keys)
-    same = S.rollout_batch(scene, comp, keys, S.Noise())
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(same)))
+    # Noise() (all zero) lowers to the very program of no noise, so its episodes are those of the
+    # noiseless loop for any key (stronger than comparing the episodes of these three keys, and it
+    # skips compiling the same program twice: measured back to back on one core, 93 s -> 73 s)
+    def program(*noise):
+        return S.rollout_batch.lower(scene, comp, keys, *noise).as_text()
+
+    assert program(S.Noise()) == program()
     for kw in ({"position": 0.05}, {"velocity": 0.1}, {"actuation": 0.1}):
         ep = S.rollout_batch(scene, comp, keys, S.Noise(**kw))
         # the world is the same draw; the agent's path differs
