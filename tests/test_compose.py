@@ -532,21 +532,22 @@ def _shipped_compose_config(overrides: list[str]):
     return cfg
 
 
-def test_dense_traffic_scene_sets_its_own_clearance():
-    """``scenario=dense_traffic`` (2 m gaps) sets its own margin, ``clearance=0.2`` (0.1 m from the
-    agent's disc), while the paper's street keeps ``V_min=0.6`` and no clearance; the command line
-    still wins."""
+def test_dense_traffic_scene_sets_its_own_composer_settings():
+    """``scenario=dense_traffic`` (2 m gaps) sets its own composer settings, ``clearance=0.2`` (0.1 m
+    from the agent's disc) and ``deadlock=tangent``, while the paper's street keeps ``V_min=0.6``,
+    no clearance and no rule; the command line still wins."""
     street = _shipped_compose_config([])
-    assert street.clearance is None and street.V_min == 0.6
+    assert street.clearance is None and street.V_min == 0.6 and street.deadlock == "none"
     cfg = _shipped_compose_config(["scenario=dense_traffic"])
-    assert cfg.clearance == 0.2 and cfg.scenario.car_gap == 6.0 and cfg.scenario.cars_per_lane == 6
+    assert cfg.clearance == 0.2 and cfg.deadlock == "tangent"
+    assert cfg.scenario.car_gap == 6.0 and cfg.scenario.cars_per_lane == 6
     assert _shipped_compose_config(["scenario=dense_traffic", "clearance=null", "V_min=0.6"]).clearance is None
 
 
 @pytest.mark.slow
 def test_dense_traffic_crosses_with_exact_primitives_at_its_clearance(tmp_path):
     """The shipped dense traffic with exact primitives (Eq. (9)), 32 seeds: 0 collisions, the disc
-    never nearer than 0.1 m to a car, and at least 30 reach the goal (measured 0.996 over 500
+    never nearer than 0.1 m to a car, and at least 30 reach the goal (measured 0.998 over 500
     seeds; at ``V_min=0.6`` the agent waited for wider gaps and 0.898 did). About 80 s."""
     from hjb_jax.runs.compose import run_compose as run
 

@@ -22,10 +22,15 @@ scenario:
   horizon: 400
   u_max: 1.0
   agent_radius: 0.1
-# The composer's margin for this scene (command-line keys still win), measured over 500 seeds
-# (docs/composition.md): 0.2 m from the agent's centre, its radius plus 0.1 m (level 0.44 for the
-# exact car at 0.8). The street's V_min = 0.6 lies 1.25 m ahead of a car at 0.8 and 0.29 m
-# behind one (Eq. (9)), which leaves 0.46 m of a 2 m gap; at 0.44 it is 0.92 and 0.22 m, which
-# leaves 0.86 m. At V_min 0.6 the agent waited for the gaps that the jitter widens: 0.898
-# success (exact primitives, 500 seeds) against 0.996 at this clearance, 0 collisions in both.
+# The composer's settings for this scene (command-line keys still win), measured over 500 seeds
+# (docs/composition.md):
+# - clearance 0.2: 0.2 m from the agent's centre, its radius plus 0.1 m (level 0.44 for the exact
+#   car at 0.8). The street's V_min = 0.6 lies 1.25 m ahead of a car at 0.8 and 0.29 m behind one
+#   (Eq. (9)), which leaves 0.46 m of a 2 m gap; at 0.44 it is 0.92 and 0.22 m, leaving 0.86 m.
+#   At V_min 0.6 the agent waited for the gaps that the jitter widens: 0.898 success (exact
+#   primitives) against 0.996 at this clearance, 0 collisions in both.
+# - deadlock tangent: with three lanes the learned composer stood ahead of a car in a lane
+#   (0.804 success, the same at 600 steps); the rule frees it (0.978). With two lanes it changes
+#   little (0.992 -> 0.996 learned, seed 0).
 clearance: 0.2
+deadlock: tangent
