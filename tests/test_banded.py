@@ -51,6 +51,24 @@ def test_scatter_equals_the_dense_gram():
         np.testing.assert_allclose(np.asarray(T.dense()), G, atol=1e-12)
 
 
+@pytest.mark.parametrize("n,b", [(41, 6), (41, 9), (6, 6)])
+def test_scatter_cells_equals_scatter_of_the_full_blocks(n, b):
+    """The triangle-only scatter of per-cell blocks gives what the full blocks' scatter gives (offsets
+    in any order; cells whose columns run past n dropped; one block or several)."""
+    rng = np.random.default_rng(n + b)
+    offsets = (3, 0, 5, 1, 6)[: min(5, b)]  # unsorted, span <= b
+    k = len(offsets)
+    a = rng.normal(size=(n, k))
+    full = a[:, :, None] * a[:, None, :] + np.diag(rng.uniform(1, 2, k))[None]
+    iu, ju = np.triu_indices(k)
+    cols = np.arange(n)[:, None] + np.asarray(offsets)[None]
+    with jax.enable_x64(True):
+        T = BlockTridiag.scatter_cells(n, b, offsets, jnp.asarray(full[:, iu, ju]))
+        ref = BlockTridiag.scatter(n, b, jnp.asarray(cols), jnp.asarray(full))
+        np.testing.assert_allclose(np.asarray(T.diag), np.asarray(ref.diag), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(T.sub), np.asarray(ref.sub), atol=1e-12)
+
+
 def test_bspline_gram_banded_equals_dense_gram_and_is_not_trivial():
     m = BSplineModel.on_disc(1.5, 0.5)
     rng = np.random.default_rng(0)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 
@@ -80,6 +81,38 @@ class BlockTridiag(eqx.Module):
         diag = out.diag.at[jnp.where(on_diag, br, drop), r % b, c % b].add(vals, mode="drop")
         sub = out.sub.at[jnp.where(below, bc, drop), r % b, c % b].add(vals, mode="drop")
         return BlockTridiag(diag, sub, n)
+
+    @staticmethod
+    def scatter_cells(n: int, b: int, offsets, tri: Float[Array, "P t"]) -> BlockTridiag:
+        """The Gram of ``P`` cells on a stencil: cell ``p``'s columns are ``p + offsets`` (``k``
+        static offsets within ``b`` of each other) and ``tri[p]`` holds its ``k x k`` block on and
+        above the diagonal, in ``np.triu_indices(k)`` order. Columns ``>= n`` are dropped.
+
+        What :meth:`scatter` gives for the full blocks, but each product lands once, in the upper
+        triangle of a diagonal block or in a sub-diagonal block (one flat scatter of ``P k (k + 1) / 2``
+        numbers), and the diagonal blocks are mirrored after: measured 1.8 -> 0.45 s at ``n = 4,225``,
+        ``k = 81`` (the 4-D double integrator's Newton matrix, float64, one core), where the full
+        ``(P, k, k)`` blocks and their two scatters were most of each interior-point iteration."""
+        o = np.asarray(offsets, np.int64)
+        iu, ju = np.triu_indices(o.size)
+        if tri.shape[-1] != iu.size:
+            raise ValueError(f"scatter_cells: {tri.shape[-1]} values per cell for {o.size} offsets "
+                             f"(need {iu.size})")
+        lo_o, hi_o = np.minimum(o[iu], o[ju]), np.maximum(o[iu], o[ju])
+        nb = block_count(n, b)
+        nd, total = nb * b * b, (2 * nb - 1) * b * b
+        p = jnp.arange(tri.shape[0], dtype=jnp.int32)[:, None]
+        r, c = p + jnp.asarray(lo_o, jnp.int32), p + jnp.asarray(hi_o, jnp.int32)  # r <= c, c - r <= b
+        br, bc = r // b, c // b
+        at_diag = br * (b * b) + (r % b) * b + c % b  # diag[br, r, c]: the upper triangle
+        at_sub = nd + br * (b * b) + (c % b) * b + r % b  # sub[br] = H[block br + 1, block br]
+        flat_idx = jnp.where((c < n) & (r >= 0), jnp.where(br == bc, at_diag, at_sub), total)
+        flat = jnp.zeros(total, tri.dtype).at[flat_idx.reshape(-1)].add(tri.reshape(-1), mode="drop")
+        U = flat[:nd].reshape(nb, b, b)
+        eye = jnp.eye(b, dtype=tri.dtype)
+        pad = (jnp.arange(nb * b) >= n).astype(tri.dtype).reshape(nb, b)
+        diag = U + jnp.swapaxes(U, 1, 2) - U * eye + pad[:, :, None] * eye
+        return BlockTridiag(diag, flat[nd:].reshape(nb - 1, b, b), n)
 
     @staticmethod
     def from_dense(H: Float[Array, "n n"], b: int) -> BlockTridiag:

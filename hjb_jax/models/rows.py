@@ -125,10 +125,25 @@ class SparseRows(eqx.Module):
         return None if self.stencil is None else max(max(self.stencil) - min(self.stencil), 1)
 
     def _cell_gram(self, w):
-        """Per-cell sums of the rows' ``k x k`` products: ``(cols (n, k), blocks (n, k, k))``.
+        """Per-cell sums of the rows' ``k x k`` products: ``(cols (n, k), blocks (n, k, k))``,
+        :meth:`_cell_tri` mirrored per cell."""
+        k = len(self.stencil)
+        iu, ju = np.triu_indices(k)
+        cell_tri = self._cell_tri(w)
+        pos = np.zeros((k, k), np.int32)
+        pos[iu, ju] = np.arange(iu.size)
+        pos[ju, iu] = np.arange(iu.size)
+        cell = cell_tri[:, pos]  # (n, k, k), symmetric
+        o = jnp.asarray(self.stencil, self.idx.dtype)
+        cols = jnp.arange(self.n, dtype=self.idx.dtype)[:, None] + o[None]
+        return cols, cell
 
-        Only the ``k (k + 1) / 2`` products on and above the diagonal are formed and summed (the
-        sum over ``M`` rows is the cost), then mirrored per cell."""
+    def _cell_tri(self, w):
+        """Per-cell sums of the rows' ``k x k`` products on and above the diagonal: (n, k (k + 1) / 2)
+        in ``np.triu_indices(k)`` order, cell ``p`` holding the rows whose columns are ``p + stencil``.
+
+        Only those ``k (k + 1) / 2`` products are formed and summed (the sum over ``M`` rows is the
+        cost)."""
         k = len(self.stencil)
         o = jnp.asarray(self.stencil, self.idx.dtype)
         iu, ju = np.triu_indices(k)
@@ -146,13 +161,7 @@ class SparseRows(eqx.Module):
             w_c, v_c, b_c = xs
             return acc.at[b_c].add((w_c[:, None] * v_c[:, iu]) * v_c[:, ju]), None
 
-        cell_tri = jax.lax.scan(add, jnp.zeros((self.n, iu.size), self.val.dtype), (wv, vv, bv))[0]
-        pos = np.zeros((k, k), np.int32)
-        pos[iu, ju] = np.arange(iu.size)
-        pos[ju, iu] = np.arange(iu.size)
-        cell = cell_tri[:, pos]  # (n, k, k), symmetric
-        cols = jnp.arange(self.n, dtype=self.idx.dtype)[:, None] + o[None]
-        return cols, cell
+        return jax.lax.scan(add, jnp.zeros((self.n, iu.size), self.val.dtype), (wv, vv, bv))[0]
 
     def normal(self, w: Float[Array, " M"]) -> BlockTridiag | Float[Array, "n n"]:
         """``A^T diag(w) A`` in the storage a Newton solve should use: block tridiagonal in blocks
@@ -167,8 +176,7 @@ class SparseRows(eqx.Module):
         b = self.band if b is None else b
         if b < self.band:
             raise ValueError(f"SparseRows.gram_banded: block size {b} is below the stencil width {self.band}")
-        cols, cell = self._cell_gram(w)
-        return BlockTridiag.scatter(self.n, b, cols, cell)
+        return BlockTridiag.scatter_cells(self.n, b, self.stencil, self._cell_tri(w))
 
     def scale(self, s: Float[Array, " M"]) -> SparseRows:
         return SparseRows(self.idx, self.val * s[:, None], self.n, self.stencil)
