@@ -516,20 +516,9 @@ def test_clearance_keeps_the_distance_in_closed_loop_and_is_validated(tmp_path):
 
 def _shipped_compose_config(overrides: list[str]):
     """``ComposeConfig`` composed from the shipped yamls exactly as ``hjb-compose OVERRIDES`` builds it."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
+    from hjb_jax.cli.compose import compose_config
 
-    from hjb_jax.cli import COMPOSE_CONF_DIR
-    from hjb_jax.cli.compose import _register
-    from hjb_jax.config.compose import ComposeConfig, scenario_from_dict
-    from hjb_jax.config.schema import from_dict
-
-    _register()
-    with initialize_config_dir(COMPOSE_CONF_DIR, version_base=None):
-        d = OmegaConf.to_container(compose("compose", overrides=overrides), resolve=True)
-    cfg = from_dict(ComposeConfig, {k: v for k, v in d.items() if k != "scenario"})
-    cfg.scenario = scenario_from_dict(d["scenario"])
-    return cfg
+    return compose_config(overrides)[0]
 
 
 def test_dense_traffic_scene_sets_its_own_composer_settings():

@@ -37,14 +37,32 @@ import os
 from hjb_jax.cli import COMPOSE_CONF_DIR, run_cli, run_hydra
 
 
-def _task(cfg_dict):
+def _from_dict(cfg_dict):
+    """The ``ComposeConfig`` of a composed config dict (the scenario's ``kind`` picks its dataclass)."""
     from hjb_jax.config.compose import ComposeConfig, scenario_from_dict
     from hjb_jax.config.schema import from_dict
+
+    cfg = from_dict(ComposeConfig, {k: v for k, v in cfg_dict.items() if k != "scenario"})
+    cfg.scenario = scenario_from_dict(cfg_dict.get("scenario"))
+    return cfg
+
+
+def compose_config(overrides: list[str]):
+    """``(ComposeConfig, resolved dict)`` composed from the shipped configs as ``hjb-compose OVERRIDES``
+    would (a scenario's own composer settings included), like ``hjb_jax.cli.train.train_config``."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    _register()
+    with initialize_config_dir(COMPOSE_CONF_DIR, version_base=None):
+        d = OmegaConf.to_container(compose("compose", overrides=list(overrides)), resolve=True)
+    return _from_dict(d), d
+
+
+def _task(cfg_dict):
     from hjb_jax.runs.compose import run_compose
 
-    rest = {k: v for k, v in cfg_dict.items() if k != "scenario"}
-    cfg = from_dict(ComposeConfig, rest)
-    cfg.scenario = scenario_from_dict(cfg_dict.get("scenario"))
+    cfg = _from_dict(cfg_dict)
     m = run_compose(cfg, resolved=cfg_dict)
     keys = ("robot", "episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
             "mean_steps_to_goal", "cbf_violation_rate", "infeasible_rate", "solve_us_median",

@@ -109,9 +109,7 @@ class BlockTridiag(eqx.Module):
         flat_idx = jnp.where((c < n) & (r >= 0), jnp.where(br == bc, at_diag, at_sub), total)
         flat = jnp.zeros(total, tri.dtype).at[flat_idx.reshape(-1)].add(tri.reshape(-1), mode="drop")
         U = flat[:nd].reshape(nb, b, b)
-        eye = jnp.eye(b, dtype=tri.dtype)
-        pad = (jnp.arange(nb * b) >= n).astype(tri.dtype).reshape(nb, b)
-        diag = U + jnp.swapaxes(U, 1, 2) - U * eye + pad[:, :, None] * eye
+        diag = BlockTridiag.zeros(n, b, tri.dtype).diag + U + jnp.swapaxes(U, 1, 2) - U * jnp.eye(b, dtype=tri.dtype)
         return BlockTridiag(diag, flat[nd:].reshape(nb - 1, b, b), n)
 
     @staticmethod
