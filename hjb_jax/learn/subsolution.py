@@ -32,7 +32,7 @@ def _unit_rows(A, b):
 
 
 def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity: int, max_contacts: int,
-              working_set: int = 0, rounds: int = 8, dual_start: float = 1.0):
+              working_set: int = 0, rounds: int = 8, dual_start: float = 1.0, tol: float = 1e-5):
     """The maximal-subsolution QP for ``mu_V`` (see module docstring).
 
     Rows (all ``<=``), one set per transition i:
@@ -46,7 +46,8 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
     (:func:`hjb_jax.learn.ipm.solve_qp_working_set`, at most ``rounds`` rounds): the first
     working set holds every contact row and an even spread of the others. Same solution to
     the interior-point tolerance; each iteration then costs ``working_set`` rows, not all.
-    ``dual_start``: the interior-point method's starting multipliers (``ipm.solve_qp``).
+    ``dual_start``: the interior-point method's starting multipliers (``ipm.solve_qp``); ``tol`` its
+    tolerance.
 
     The QP is assembled and solved in float64 inside a scoped ``jax.enable_x64``
     (the rest of the program stays float32): in float32 the interior-point
@@ -63,11 +64,18 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
         model64, tr64 = jax.tree.map(f64, (model, tr))
         task64 = jax.tree.map(f64, task)
         z, res, counts = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
-                                      model.qp_whiten, working_set, rounds, dual_start)
+                                      model.qp_whiten, working_set, rounds, dual_start, tol)
     return z.astype(out_dtype), res, counts
 
 
-def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten, working_set, rounds, dual_start):
+def critic_qp_rows(model, tr, task, n_positivity: int, max_contacts: int):
+    """The rows of the maximal-subsolution QP on ``tr`` (see :func:`critic_qp`), before unit scaling.
+
+    Returns ``(A (M', n) rows, b (M',), kind (M',), J)``: the ``M`` subsolution rows, then
+    ``max_contacts`` contact rows (padding ``0 mu <= 1`` where fewer transitions terminated), then
+    ``min(n_positivity, M)`` positivity rows; ``kind`` is 0 on subsolution and positivity rows, 2 on
+    a contact row and -2 on contact padding (the first working set's priority); ``J`` the (M, n)
+    feature rows at the visited states."""
     J = model.critic_rows(tr.x)
     D = model.critic_directional_rows(tr.x, tr.xdot)
     A1 = combine(D, J, -1.0, task.discount)
@@ -84,26 +92,29 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
     b3 = jnp.zeros(n_pos, b1.dtype)
     A = concat_rows([A1, A2, A3])
     b = jnp.concatenate([b1, b2, b3])
-    w = J.rmatvec(jnp.full(J.m, 1.0 / J.m, b1.dtype))
-    if whiten:
-        # Solve in coordinates where the features on the data are orthonormal
-        # (head = T z), dropping directions the data cannot see. MLP features are
-        # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
-        # singular even in float64.
-        _, S, Vt = jnp.linalg.svd(J.dense(), full_matrices=False)
-        keep = S > 1e-7 * S[0]
-        T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
-        A, w = DenseRows(A.dense() @ T), w @ T
-        P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(w.shape[0], dtype=w.dtype)
-    else:
-        mw = jnp.mean(jnp.abs(w))
-        P = model.qp_penalty(reg * mw, mw)
+    kind = jnp.concatenate([jnp.zeros(b1.shape[0]), jnp.where(term, 2.0, -2.0), jnp.zeros(n_pos)])
+    return A, b, kind, J
+
+
+def solve_critic_qp(model, A, b, w, kind, reg, iters, working_set, rounds, dual_start, priority=None, tol=1e-5):
+    """Solve ``min -w.mu + 1/2 mu^T P mu`` s.t. ``A mu <= b`` with ``P = model.qp_penalty(reg mean|w|,
+    mean|w|)`` (the maximal-subsolution QP of :func:`critic_qp`, un-whitened coordinates).
+
+    ``A`` (M, n) rows and ``b`` (M,) as :func:`critic_qp_rows` gives them (they are scaled to unit
+    norm here), ``w`` (n,) the objective's mean feature row, ``kind`` (M,) the rows' first-working-set
+    priority class; ``priority`` (M,), when given, replaces the first working set's default order (a
+    warm start: ``hjb_jax.learn.continual`` ranks the rows by their slack at the previous mean);
+    ``tol`` the interior-point tolerance. Returns the :class:`~hjb_jax.learn.ipm.IPMResult` (its
+    ``y`` in the order of the rows given)."""
+    mw = jnp.mean(jnp.abs(w))
+    P = model.qp_penalty(reg * mw, mw)
     A, b = _unit_rows(A, b)
     # First working set (working_set > 0): every contact row (they anchor V <= 0), then the other
     # rows in a low-discrepancy order (an even spread over the batch), padding rows last.
-    spread = jnp.mod(jnp.arange(b.shape[0], dtype=b.dtype) * 0.6180339887498949, 1.0)
-    kind = jnp.concatenate([jnp.zeros(b1.shape[0]), jnp.where(term, 2.0, -2.0), jnp.zeros(n_pos)])
-    priority = kind.astype(b.dtype) + spread
+    if priority is None:
+        spread = jnp.mod(jnp.arange(b.shape[0], dtype=b.dtype) * 0.6180339887498949, 1.0)
+        priority = kind.astype(b.dtype) + spread
+    order = None
     if A.band is not None:
         # Rows on a grid stencil, sorted by their cell: the QP is the same (its rows are a set), and
         # each Newton matrix's per-cell sums then hit one cell after another instead of jumping
@@ -112,11 +123,39 @@ def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten
         A, b, priority = A.take(order), b[order], priority[order]
     if 0 < working_set < b.shape[0]:
         res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters, priority=priority,
-                                   dual_start=dual_start)
+                                   dual_start=dual_start, tol=tol)
     else:
-        res = solve_qp(P, -w, A, b, iters=iters, dual_start=dual_start)
-    z = T @ res.z if whiten else res.z
-    return z, res, J.column_counts()
+        res = solve_qp(P, -w, A, b, iters=iters, dual_start=dual_start, tol=tol)
+    if order is not None:
+        res = res._replace(y=jnp.zeros_like(res.y).at[order].set(res.y))
+    return res
+
+
+def _critic_qp64(model, tr, task, reg, iters, n_positivity, max_contacts, whiten, working_set, rounds, dual_start,
+                 tol=1e-5):
+    A, b, kind, J = critic_qp_rows(model, tr, task, n_positivity, max_contacts)
+    w = J.rmatvec(jnp.full(J.m, 1.0 / J.m, b.dtype))
+    if not whiten:
+        res = solve_critic_qp(model, A, b, w, kind, reg, iters, working_set, rounds, dual_start, tol=tol)
+        return res.z, res, J.column_counts()
+    # Solve in coordinates where the features on the data are orthonormal
+    # (head = T z), dropping directions the data cannot see. MLP features are
+    # nearly collinear (condition ~1e8 at init) and the Newton matrix would be
+    # singular even in float64.
+    _, S, Vt = jnp.linalg.svd(J.dense(), full_matrices=False)
+    keep = S > 1e-7 * S[0]
+    T = jnp.where(keep[None, :], Vt.T / jnp.where(keep, S, 1.0)[None, :], 0.0)
+    A, w = DenseRows(A.dense() @ T), w @ T
+    P = reg * jnp.mean(jnp.abs(w)) * jnp.eye(w.shape[0], dtype=w.dtype)
+    A, b = _unit_rows(A, b)
+    spread = jnp.mod(jnp.arange(b.shape[0], dtype=b.dtype) * 0.6180339887498949, 1.0)
+    priority = kind.astype(b.dtype) + spread
+    if 0 < working_set < b.shape[0]:
+        res = solve_qp_working_set(P, -w, A, b, working_set, rounds, iters=iters, priority=priority,
+                                   dual_start=dual_start, tol=tol)
+    else:
+        res = solve_qp(P, -w, A, b, iters=iters, dual_start=dual_start, tol=tol)
+    return T @ res.z, res, J.column_counts()
 
 
 def actor_lm(model: LinearHeads, tr, task, iters: int, damping: float = 1e-3,
