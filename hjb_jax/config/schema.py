@@ -68,6 +68,13 @@ class EnvConfig:
     near_fraction: float = 0.3
     near_band: float = 1.0
     speed_max: float = 1.5  # double integrator: relative speeds |w| <= this (starts, domain, evaluation)
+    # start=uncertainty: the budget in start_rounds rounds; each later round starts 1 - start_uniform of
+    # its episodes where the posterior's sigma_V is largest (hjb_jax.learn.guided; B-spline or GP, 2-D)
+    start: str = "uniform"  # uniform | uncertainty
+    start_rounds: int = 4
+    start_pool: int = 8  # candidate starts per guided episode
+    start_power: float = 2.0  # P(start) proportional to sigma_V ** start_power
+    start_uniform: float = 0.25  # share of a guided round's episodes that keep the uniform draw
 
 
 @dataclass

@@ -81,6 +81,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     check_positive("model.heading_spacing", m.heading_spacing)
     check_positive("model.speed_spacing", m.speed_spacing)
     check_positive("env.speed_max", ev.speed_max)
+    if ev.start not in ("uniform", "uncertainty"):
+        raise ConfigError(f"env.start must be uniform or uncertainty (got {ev.start!r})")
+    check_int_at_least("env.start_rounds", ev.start_rounds, 2)
+    check_int_at_least("env.start_pool", ev.start_pool, 1)
+    check_nonneg("env.start_power", ev.start_power)
+    if not 0.0 <= check_finite("env.start_uniform", ev.start_uniform) <= 1.0:
+        raise ConfigError(f"env.start_uniform must be in [0, 1] (got {ev.start_uniform})")
     if robot.state_dim > 2 and m.type == "gp":
         raise ConfigError(f"model.type=gp is the dense GP, 2-D only: robot={cfg.robot.name} has a "
                           f"{robot.state_dim}-D state (use model=bspline, the sparse critic)")
@@ -134,10 +141,31 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("w_residual", "w_actor_residual", "w_contact", "w_subsolution", "w_positivity", "push_start",
               "push_end"):
         check_nonneg(f"trainer.first_order.{k}", getattr(f, k))
+    if ev.start == "uncertainty":
+        _check_guided(cfg, robot)
     check_int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
     return cfg
+
+
+def _check_guided(cfg: TrainConfig, robot) -> None:
+    """``env.start=uncertainty`` needs what its posterior needs, and splits one epoch's budget."""
+    t = cfg.trainer
+    why = None
+    if t.rule != "maximal_subsolution" or cfg.model.type not in ("bspline", "gp"):
+        why = (f"the posterior of a maximal-subsolution fit (trainer.rule=maximal_subsolution, model=bspline or "
+               f"gp; got trainer.rule={t.rule}, model.type={cfg.model.type})")
+    elif robot.state_dim > 2:
+        why = f"the posterior, built for 2-D states only (robot={cfg.robot.name} has {robot.state_dim})"
+    elif t.epochs != 1:
+        why = f"one epoch, whose budget it splits into env.start_rounds rounds (got trainer.epochs={t.epochs})"
+    elif t.n_envs < cfg.env.start_rounds:
+        why = f"at least env.start_rounds={cfg.env.start_rounds} episodes (got trainer.n_envs={t.n_envs})"
+    elif cfg.resume:
+        why = "a run without train-state checkpoints (resume=true is not available)"
+    if why is not None:
+        raise ConfigError(f"env.start=uncertainty needs {why}")
 
 
 def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:

@@ -275,7 +275,7 @@ def step_auto_reset(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
 
 
 def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: int,
-                    policy=None, uniform_fraction=1.0, noise=0.3) -> Transition:
+                    policy=None, uniform_fraction=1.0, noise=0.3, starts=None) -> Transition:
     """Collect ``n_envs x n_steps`` exploration transitions.
 
     Each input is, with probability ``uniform_fraction``, uniform in the input ball
@@ -287,12 +287,20 @@ def rollout_explore(params: EnvParams, key: PRNGKeyArray, n_envs: int, n_steps: 
 
     Args:
         policy: ``(N, n) -> (N, m)`` (e.g. a model's ``policy``) or ``None``.
+        starts: ``(n_envs, n)`` first states of the episodes (``None``: :func:`reset`'s draw);
+            episodes that end restart from :func:`reset` either way. Uncertainty-guided
+            exploration (``hjb_jax.learn.guided``) passes the states it picked.
 
     Returns:
         a ``Transition`` whose leaves have leading shape ``(n_steps, n_envs)``.
     """
     k_reset, k_act = jax.random.split(key)
     states = jax.vmap(reset, (None, 0))(params, jax.random.split(k_reset, n_envs))
+    if starts is not None:
+        if starts.shape != states.x.shape:
+            raise ValueError(f"rollout_explore: starts must have shape {states.x.shape} (n_envs, state dim), "
+                             f"got {starts.shape}")
+        states = states._replace(x=jnp.asarray(starts, states.x.dtype))
 
     def body(states, k):
         k1, k2, k3 = jax.random.split(k, 3)

@@ -205,6 +205,8 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
         warnings.warn(f"{t.n_envs * t.n_steps} transitions for {n_base} GP base points: below 20 per "
                       "base point the fit is unreliable (measured: 2,000 transitions gave V rel. RMSE 6.6, "
                       "20,000 gave 0.04)", stacklevel=2)
+    if cfg.env.start == "uncertainty":
+        return _run_guided(cfg, built, out, resolved, t_start)
     state, prev_seconds = _initial_state(cfg, out, built.model, built.rule, resolved)
     start = int(state.epoch)
     log = _History(out / "history.jsonl", start)
@@ -233,6 +235,20 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     return _finish(cfg, built, out, model, hist, resolved, t_start)
 
 
+def _run_guided(cfg: C.TrainConfig, built: C.Built, out: Path, resolved: dict, t_start: float) -> dict:
+    """``env.start=uncertainty``: one epoch's budget in rounds of uncertainty-guided starts
+    (``hjb_jax.learn.guided``); the primitive's posterior then reads the union of the rounds."""
+    from hjb_jax.learn.guided import GuidedSettings, train_guided
+
+    t, ev = cfg.trainer, cfg.env
+    g = GuidedSettings(rounds=ev.start_rounds, pool=ev.start_pool, power=ev.start_power, uniform=ev.start_uniform)
+    model, hist, data = train_guided(built.env, built.model, built.rule, built.task, t.posterior, g,
+                                     n_envs=t.n_envs, n_steps=t.n_steps, seed=cfg.seed, progress=cfg.progress)
+    rows = {k: v for k, v in hist.items() if isinstance(v, np.ndarray) and v.ndim == 1}
+    _History(out / "history.jsonl", 0).append(ev.start_rounds, rows)
+    return _finish(cfg, built, out, model, hist, resolved, t_start, data=data)
+
+
 def make_primitive(built: C.Built, model) -> Primitive:
     """The primitive of a trained ``model`` for the element of ``built``."""
     return Primitive(model=model, shape=built.shape, velocity=built.env.dynamics.velocity, cost=built.task.cost,
@@ -247,12 +263,14 @@ def _exploration(env, key, n_envs: int, n_steps: int):
     return envlib.rollout_explore(env, key, n_envs, n_steps)
 
 
-def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict):
+def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None):
     """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``), or None.
 
     The training transitions are those of the last epoch, drawn again from its key (the
     maximal subsolution of that epoch is the trained head); the held-out episodes, as many, come
-    from a key no epoch uses. ``info`` receives the timing and the noise model's figures."""
+    from a key no epoch uses. ``data`` (leading shape ``(T, E)``): the training transitions
+    instead (``env.start=uncertainty``: every round's). ``info`` receives the timing and the noise
+    model's figures."""
     import warnings
 
     from hjb_jax.learn.posterior import fit_posterior
@@ -269,8 +287,11 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict):
         info["posterior"] = "not built (state dimension > 2)"
         return None
     t0 = time.perf_counter()
-    key = jax.random.split(jax.random.PRNGKey(cfg.seed), t.epochs)[-1]
-    tr = envlib.flatten(_exploration(built.env, key, t.n_envs, t.n_steps))
+    if data is None:
+        key = jax.random.split(jax.random.PRNGKey(cfg.seed), t.epochs)[-1]
+        tr = envlib.flatten(_exploration(built.env, key, t.n_envs, t.n_steps))
+    else:
+        tr = envlib.flatten(data)
     held = _exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
     if t.subsolution.midpoint:
         tr = midpoints(tr)
@@ -282,7 +303,7 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict):
 
 
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
-            t_start: float) -> dict:
+            t_start: float, data=None) -> dict:
     """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json.
 
     ``cfg`` supplies the run's own settings only (figures, seed, the labels in metrics.json).
@@ -290,7 +311,7 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     jax.block_until_ready(model)
     prim = make_primitive(built, model)
     post_info = {}
-    post = _posterior(cfg, built, model, post_info)
+    post = _posterior(cfg, built, model, post_info, data)
     if post is not None:
         prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
