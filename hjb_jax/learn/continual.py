@@ -9,16 +9,23 @@ matrix of the posterior (MATH.md section 10) updates as a Kalman filter does.
 
 - **Objective.** The sum of the feature rows over the visited states and their count. The merged
   objective ``(sum_old + sum_new) / (N_old + N_new)`` is the union's mean feature row, exactly.
-- **Subsolution rows.** The ``capacity`` old rows ``A_critic >= 0`` of smallest slack at the
-  current mean (unit rows: the slack is the distance of the mean to the row's hyperplane), as
-  their transitions ``(x, xdot, C)``. Dropping a row that stays satisfied at the merged solution
-  changes nothing (a convex QP: the merged optimum over the kept rows is feasible for the union,
-  hence the union's optimum). The memory carries a lower bound on the slack of every dropped
-  row, per cell of the basis's stencil: ``sigma_p``. A unit row of cell ``p`` moves by at most
-  ``|dz[p + stencil]|`` when the mean moves by ``dz``, so after a merge every dropped row is
-  still satisfied where ``sigma_p - |dz[p + stencil]| > 0`` for every ``p``: the merge reports
-  this certificate (``certified``); where it holds, the merged critic is the batch maximal
-  subsolution on the union to the interior-point tolerance. A dense basis keeps one bound.
+- **Subsolution rows.** By default every old row ``A_critic >= 0``, as its transition
+  ``(x, xdot, C)``: five numbers a transition (16 MB at 400,000 in float64), so the merged QP is
+  the union's QP exactly and its solution is the batch maximal subsolution on the union to the
+  interior-point tolerance. A row that is slack at the union's optimum could be dropped (a convex
+  QP: the optimum over the kept rows is feasible for the union, hence its optimum), but which rows
+  those are is known only after the solve. Measured on the default B-spline car (6,536 weights,
+  50,000 + 50,000 transitions): 0.4% of the old rows have unit slack < 1e-4 at the old mean, yet
+  the rows that bind at the union's optimum rank up to 4.5% of the rows by that slack (those with
+  slack < 1e-3 there: up to 27%). With ``capacity = K`` the memory keeps the ``K`` rows of
+  smallest slack at the current mean (unit rows: the slack is the distance of the mean to the
+  row's hyperplane) and a lower bound ``sigma_p`` on the slack of every row it dropped, per cell
+  ``p`` of the stencil. A unit row of cell ``p`` moves by at most ``|dz[p + stencil]|`` when the
+  mean moves by ``dz``, so after a merge every dropped row is still satisfied if
+  ``sigma_p - |dz[p + stencil]| > 0`` for every ``p``: the merge reports that certificate
+  (``certified``). It is sufficient, not necessary, and rarely holds after a merge that moves V
+  (the worst case over a stencil is loose); a pruned memory is an approximation otherwise. A
+  dense basis keeps one bound, ``|dz|``.
 - **Contact and positivity rows.** All of them, as states (at most ``max_contacts`` and
   ``n_positivity``, the budgets of :func:`hjb_jax.learn.subsolution.critic_qp`). The budgets
   are the union's: the contacts are the first ``max_contacts`` terminated transitions of the
@@ -26,9 +33,11 @@ matrix of the posterior (MATH.md section 10) updates as a Kalman filter does.
 - **Actor** (``trainer.subsolution.actor=linear``). The target of
   :func:`hjb_jax.learn.subsolution.actor_linear` is ``t_i = c0_i + h_i . mu_V`` with
   ``c0 = C - 1/2 u^T R u`` and ``h_i`` the critic row of ``A_critic``: linear in the critic head.
-  So its normal equations are carried exactly: the Gram ``Jr^T Jr`` of the actor rows (block
-  tridiagonal on a grid), ``Jr^T c0``, and the cross term ``Jr^T H`` (per cell of the stencil,
-  ``n k^2 (m + 1)`` numbers; dense for a dense basis). Each batch contributes its first
+  So its normal equations are carried exactly: the Gram ``Jr^T Jr`` of the actor rows (per cell
+  of the stencil, on and above the diagonal: ``n K (K + 1) / 2`` numbers, ``K = k (m + 1)``),
+  ``Jr^T c0``, and the cross term ``Jr^T H`` (per cell, ``n k^2 (m + 1)`` numbers); dense for a
+  dense basis. At 6,536 weights (k = 16, m = 2) they are 61 and 40 MB in float64, whatever the
+  number of transitions: most of the memory. Each batch contributes its first
   ``max(12000, 12 n)`` transitions (``actor_linear``'s own cap), so the merged actor is
   ``actor_linear`` on the union of those points with the merged critic, exactly. The
   Levenberg-Marquardt actor (``actor=lm``) has no finite summary and is refused.
@@ -76,7 +85,8 @@ class Memory(eqx.Module):
         contact_x: (max_contacts, d) contact states (``x_next`` of terminated transitions);
             ``contact_valid`` (max_contacts,).
         positivity_x: (n_positivity, d) the first visited states; ``positivity_valid``.
-        actor_gram: ``Jr^T Jr`` over the actor's points, ``(m + 1) n`` square (BlockTridiag on a grid).
+        actor_gram: ``Jr^T Jr`` over the actor's points: on a grid its per-cell sums on and above the
+            diagonal (n, K (K + 1) / 2), ``K = k (m + 1)``; dense ``(m + 1) n`` square otherwise.
         actor_rhs0: ((m + 1) n,) ``Jr^T c0``.
         actor_cross: (n, k, k, m + 1) per-cell ``sum h_b B_a g_c`` on a grid, else ((m + 1) n, n).
         actor_count: () points in the actor's statistics.
@@ -99,7 +109,7 @@ class Memory(eqx.Module):
     contact_valid: Bool[Array, " C"]
     positivity_x: Float[Array, "P d"]
     positivity_valid: Bool[Array, " P"]
-    actor_gram: BlockTridiag | Float[Array, "na na"]
+    actor_gram: Float[Array, "n t"] | Float[Array, "na na"]
     actor_rhs0: Float[Array, " na"]
     actor_cross: Float[Array, "..."]
     actor_count: Float[Array, ""]
@@ -238,8 +248,29 @@ def _actor_solve(H, rhs, cg_iters: int, damping: float):
 
 
 def _actor_stats(model, tr, task, n_critic):
+    """``(gram, Jr^T c0, cross, count)`` of ``actor_linear`` on ``tr``. On a grid stencil the Gram is kept
+    as its per-cell sums on and above the diagonal, (n, K (K + 1) / 2) for ``K = k (m + 1)`` (what
+    :meth:`BlockTridiag.scatter_cells` takes: 61 MB at n = 6,536 in float64, against 220 MB as a
+    block-tridiagonal matrix in blocks of the band); dense otherwise."""
     Jr, c0, H, B, g = _actor_rows(model, tr, task)
-    return Jr.normal(jnp.ones_like(c0)), Jr.rmatvec(c0), _cross(B, H, g, n_critic), jnp.asarray(c0.shape[0], c0.dtype)
+    w = jnp.ones_like(c0)
+    if _stencil(Jr) is None:
+        gram = Jr.gram(w)
+    else:
+        gram = Jr._cell_tri(w)[:: g.shape[1]]  # a row's first column is its cell times m + 1
+    return gram, Jr.rmatvec(c0), _cross(B, H, g, n_critic), jnp.asarray(c0.shape[0], c0.dtype)
+
+
+def _actor_gram(gram, stencil, n_actor: int, m1: int):
+    """The actor's Gram ``Jr^T Jr`` as the solve takes it: a :class:`BlockTridiag` in blocks of the
+    actor rows' band (``SparseRows.outer``'s stencil) rebuilt from the per-cell sums, or the dense
+    matrix (``stencil`` None)."""
+    if stencil is None:
+        return gram
+    st = tuple(int(o) * m1 + c for o in stencil for c in range(m1))
+    n = n_actor * m1
+    full = jnp.zeros((n, gram.shape[1]), gram.dtype).at[::m1].set(gram)
+    return BlockTridiag.scatter_cells(n, max(max(st) - min(st), 1), st, full)
 
 
 def _actor_fit(model, mem_gram, mem_rhs0, mem_cross, stencil, w_v, tr_eval, task, cg_iters: int):
@@ -247,7 +278,7 @@ def _actor_fit(model, mem_gram, mem_rhs0, mem_cross, stencil, w_v, tr_eval, task
     n = model.actor_weights().shape[0]
     m = model.actor_weights().shape[1]
     rhs = mem_rhs0 + _cross_apply(mem_cross, w_v, stencil, n)
-    theta = _actor_solve(mem_gram, rhs, cg_iters, 1e-3)
+    theta = _actor_solve(_actor_gram(mem_gram, stencil, n, m + 1), rhs, cg_iters, 1e-3)
     Jr, c0, H, _, _ = _actor_rows(model, tr_eval, task)
     r = Jr.matvec(theta) - (c0 + H.matvec(w_v))
     return theta.reshape(n, m + 1)[:, :m], jnp.sqrt(jnp.mean(r**2))
@@ -312,6 +343,7 @@ def memory_from_fit(model: LinearHeads, tr, task, s: SubsolutionSettings, capaci
     Returns a float64 :class:`Memory`."""
     _check_settings(model, s)
     _check_transitions(tr, model_dim=None)
+    _check_rows(model, tr.x)
     if s.midpoint:
         tr = midpoints(tr)
     with jax.enable_x64(True):
@@ -476,6 +508,15 @@ def add_information(memory: Memory, model: LinearHeads, tr, task, noise: Float[A
 _FLOAT_FIELDS = ("x", "u", "xdot", "x_next", "cost")
 
 
+def _check_rows(model, x1):
+    """The actor rows must share the critic rows' stencil (the cross term is summed per cell)."""
+    x1 = jnp.asarray(np.asarray(x1)[:1], jnp.float32)
+    sc, sa = _stencil(model.critic_rows(x1)), _stencil(model.actor_rows(x1))
+    if sc != sa:
+        raise ValueError(f"continual: the actor rows are on stencil {sa}, the critic rows on {sc} (stencil)")
+    return sc
+
+
 def _check_settings(model, s):
     if getattr(model, "qp_whiten", False):
         raise ValueError(f"continual: {type(model).__name__} solves its QP whitened by the data's own SVD, "
@@ -509,7 +550,7 @@ def _check(mem: Memory, model, tr, task, s):
     if n != mem.n_basis:
         raise ValueError(f"continual: the model's basis has {n} critic weights, the memory's {mem.n_basis} "
                          "(n_basis)")
-    st = _stencil(model.critic_rows(jnp.asarray(mem.kept_x[:1], jnp.float32)))
+    st = _check_rows(model, mem.kept_x)
     if st != mem.stencil:
         raise ValueError(f"continual: the model's rows are on stencil {st}, the memory's on {mem.stencil} (stencil)")
     _check_transitions(tr, mem.kept_x.shape[1])
