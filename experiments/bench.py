@@ -200,11 +200,13 @@ def table(m: dict, seconds: dict) -> str:
     if po:
         for r in po["training"]:
             L.append(f"| posterior after training, {r['element']} (default trainer): its time vs the training time, "
-                     f"compile included / compiled | {r['posterior_seconds']:.1f} / {r['posterior_warm_seconds']:.1f} s "
+                     f"compile included / compiled | {r['posterior_seconds']:.1f} / "
+                     f"{r['posterior_warm_seconds']:.1f} s "
                      f"| {r['train_seconds']:.1f} s | {r['ratio_cold']:.2f}x / {r['ratio_warm']:.2f}x | <= 0.3x |")
         cs = po["compose"]
         L.append(f"| composer step with risk rows ({cs['obstacles']} obstacles), margin / chance vs kappa = 0 | "
-                 f"{cs['step_us']['margin']:.0f} / {cs['step_us']['chance']:.0f} us | {cs['step_us']['kappa0']:.0f} us | "
+                 f"{cs['step_us']['margin']:.0f} / {cs['step_us']['chance']:.0f} us | "
+                 f"{cs['step_us']['kappa0']:.0f} us | "
                  f"{cs['ratio']['margin']:.2f}x / {cs['ratio']['chance']:.2f}x | <= 1.5x |")
     sc = _load("scaling")
     if sc and sc.get("rows"):

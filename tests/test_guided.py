@@ -82,9 +82,11 @@ def test_a_guided_run_spends_the_budget_and_starts_where_sigma_is_large(tmp_path
     from hjb_jax.cli.train import train_config
     from hjb_jax.runs.pipeline import run
 
+    # the dense GP on a coarse grid: the cheapest posterior to compile (the B-spline's is tested in
+    # test_posterior); the rounds do not depend on the basis
     n_envs, n_steps = 200, 50
     cfg, d = train_config(["env.start=uncertainty", "env.start_rounds=2", "env.start_power=8",
-                           f"trainer.n_envs={n_envs}", "model.knot_spacing=0.5", "model.refine=1",
+                           f"trainer.n_envs={n_envs}", "model=gp", "trainer=default", "model.spacing=1.0",
                            "trainer.posterior.enabled=false", "reference=none", "progress=false", "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["env_steps"] == n_envs * n_steps
