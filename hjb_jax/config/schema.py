@@ -137,7 +137,10 @@ class TrainerConfig:
     ``rule``: maximal_subsolution (``subsolution``) | distill (``subsolution`` for
     the kernel-basis solve, then ``distill``) | adam, sgd (``first_order``) |
     ppo, sb3_ppo (``ppo``). Settings of the rules not chosen are ignored. ``posterior``: the error
-    bars built after a maximal-subsolution fit (``hjb_jax.learn.posterior``).
+    bars built after a maximal-subsolution fit (``hjb_jax.learn.posterior``). ``keep_memory``: also
+    write the fit's :class:`hjb_jax.learn.continual.Memory` next to the primitive (``memory/`` and
+    ``memory.json``; 118.6 MB at the default B-spline budget), which ``resume_from`` merges new data
+    into (maximal_subsolution, model=bspline or gp, subsolution.actor=linear, one epoch, uniform starts).
     """
 
     name: str = "default"
@@ -151,6 +154,7 @@ class TrainerConfig:
     first_order: FirstOrderSettings = field(default_factory=FirstOrderSettings)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
+    keep_memory: bool = False
 
 
 @dataclass
@@ -170,6 +174,9 @@ class TrainConfig:
     reference: str = "auto"  # auto | grid | none
     resume: bool = False  # continue from out_dir/train_state if a checkpoint is there
     checkpoint_every: int = 500  # epochs between train-state checkpoints (0: none); also at the end
+    # continual learning: merge this run's batch into the primitive (and its memory, written with
+    # trainer.keep_memory=true) in this directory; the result is the maximal subsolution on the union
+    resume_from: Optional[str] = None
 
 
 def from_dict(cls, d: dict[str, Any], prefix: str = ""):

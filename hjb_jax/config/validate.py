@@ -143,6 +143,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         check_nonneg(f"trainer.first_order.{k}", getattr(f, k))
     if ev.start == "uncertainty":
         _check_guided(cfg, robot)
+    if t.keep_memory or cfg.resume_from is not None:
+        _check_continual(cfg)
     check_int_at_least("checkpoint_every", cfg.checkpoint_every, 0)
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
@@ -166,6 +168,34 @@ def _check_guided(cfg: TrainConfig, robot) -> None:
         why = "a run without train-state checkpoints (resume=true is not available)"
     if why is not None:
         raise ConfigError(f"env.start=uncertainty needs {why}")
+
+
+def _check_continual(cfg: TrainConfig) -> None:
+    """``trainer.keep_memory`` and ``resume_from`` need a fit that ``hjb_jax.learn.continual`` can
+    summarise: one maximal-subsolution batch fit of a fixed basis with the linear actor."""
+    t = cfg.trainer
+    key = "resume_from" if cfg.resume_from is not None else "trainer.keep_memory=true"
+    why = None
+    if t.rule != "maximal_subsolution":
+        why = f"trainer.rule=maximal_subsolution (got {t.rule})"
+    elif cfg.model.type not in ("bspline", "gp"):
+        why = (f"model=bspline or gp, a fixed basis (got model.type={cfg.model.type}: its QP is whitened by "
+               "the data's own SVD, which a memory cannot carry)")
+    elif t.subsolution.actor != "linear":
+        why = (f"trainer.subsolution.actor=linear (got {t.subsolution.actor!r}: the Levenberg-Marquardt actor "
+               "has no finite summary)")
+    elif t.epochs != 1:
+        why = (f"trainer.epochs=1 (got {t.epochs}): the memory summarises one batch fit, and each epoch's "
+               "fit reads only that epoch's batch")
+    elif cfg.env.start != "uniform":
+        why = (f"env.start=uniform (got {cfg.env.start}: the guided run's fit reads the union of its rounds; "
+               "not supported)")
+    elif cfg.resume_from is not None and cfg.resume:
+        why = "resume=false (resume=true continues an interrupted run in out_dir; resume_from merges a new batch)"
+    elif cfg.resume_from is not None and not str(cfg.resume_from).strip():
+        why = "a primitive directory (got an empty string)"
+    if why is not None:
+        raise ConfigError(f"{key} needs {why}")
 
 
 def validate_ppo(p: PPOConfig, sb3: bool = False) -> PPOConfig:

@@ -207,6 +207,10 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
                       "20,000 gave 0.04)", stacklevel=2)
     if cfg.env.start == "uncertainty":
         return _run_guided(cfg, built, out, resolved, t_start)
+    if cfg.resume_from is not None:  # continual learning (hjb_jax.runs.continual)
+        from hjb_jax.runs.continual import run_resume_from
+
+        return run_resume_from(cfg, built, out, resolved, t_start)
     state, prev_seconds = _initial_state(cfg, out, built.model, built.rule, resolved)
     start = int(state.epoch)
     log = _History(out / "history.jsonl", start)
@@ -232,7 +236,12 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     hist["env_steps"] = t.epochs * t.n_envs * t.n_steps
     if "loss" not in hist:  # resumed a finished run: nothing left to train
         hist["loss"] = np.asarray([log.last.get("loss", float("nan"))])
-    return _finish(cfg, built, out, model, hist, resolved, t_start)
+    memory = None
+    if t.keep_memory:  # the summary that resume_from merges into (hjb_jax.runs.continual)
+        from hjb_jax.runs.continual import memory_of_run
+
+        memory = memory_of_run(cfg, built, model)
+    return _finish(cfg, built, out, model, hist, resolved, t_start, memory=memory, memory_seeds=[cfg.seed])
 
 
 def _run_guided(cfg: C.TrainConfig, built: C.Built, out: Path, resolved: dict, t_start: float) -> dict:
@@ -303,15 +312,29 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
 
 
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
-            t_start: float, data=None) -> dict:
+            t_start: float, data=None, skip_posterior: str | None = None, extra: dict | None = None,
+            memory=None, memory_seeds: list[int] | None = None) -> dict:
     """Evaluate a trained model, save it as a primitive, draw its figures, write metrics.json.
 
     ``cfg`` supplies the run's own settings only (figures, seed, the labels in metrics.json).
+    ``skip_posterior``: build no posterior, and say why in ``metrics["posterior"]``; ``extra``: more
+    entries of metrics.json; ``memory``: the fit's ``hjb_jax.learn.continual.Memory`` (of the batches
+    of ``memory_seeds``), written next to the primitive (else a stale one is removed).
     """
+    from hjb_jax.runs.continual import drop_memory, save_memory
+
     jax.block_until_ready(model)
     prim = make_primitive(built, model)
     post_info = {}
-    post = _posterior(cfg, built, model, post_info, data)
+    if skip_posterior is None:
+        post = _posterior(cfg, built, model, post_info, data)
+    else:
+        post = None
+        if cfg.trainer.posterior.enabled:
+            import warnings
+
+            warnings.warn(f"trainer.posterior: {skip_posterior}; the primitive has no value_std", stacklevel=3)
+            post_info["posterior"] = skip_posterior
     if post is not None:
         prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
@@ -351,6 +374,12 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
                       f"dual residual {metrics.get('qp_dual', float('nan')):.2g}); check the metrics. "
                       "trainer.subsolution.qp_iters (with a working set: working_rounds or working_set) or more "
                       "transitions may help", stacklevel=3)
+    metrics.update(extra or {})
+    if memory is not None:
+        mem_meta = save_memory(out, memory, built, cfg.trainer.subsolution, memory_seeds or [])
+        metrics.update(memory_bytes=mem_meta["nbytes"], memory_transitions=mem_meta["transitions"])
+    else:
+        drop_memory(out)
     save_primitive(out, prim, config=resolved, metrics=metrics)
     if cfg.figures:
         from hjb_jax.plotting import primitive as plotting
