@@ -19,7 +19,8 @@ from hjb_jax.cli.train import train_config
 from hjb_jax.learn.subsolution import critic_qp
 from hjb_jax.primitive.core import load_primitive
 from hjb_jax.runs import continual
-from hjb_jax.runs.continual import batch_of_run, load_memory
+from hjb_jax.runs.batches import last_epoch_batch
+from hjb_jax.runs.continual import load_memory
 from hjb_jax.runs.pipeline import run
 
 ARGS = ["model.knot_spacing=0.8", "model.refine=1", "trainer.n_envs=100", "figures=false", "progress=false",
@@ -52,7 +53,7 @@ def test_resumed_critic_is_the_batch_maximal_subsolution_on_the_union(runs):
     a, b, mb = runs["a"], runs["b"], runs["mb"]
     cfg = _cfg("seed=0")
     built = C.build(C.validate(cfg))
-    ta, tb = batch_of_run(cfg, built), batch_of_run(_cfg("seed=1"), built)
+    ta, tb = last_epoch_batch(cfg, built), last_epoch_batch(_cfg("seed=1"), built)
     union = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), ta, tb)
     s = cfg.trainer.subsolution
 

@@ -90,12 +90,8 @@ def _rollout(env, key, starts, n_steps: int, n: int):
     return envlib.rollout_explore(env, key, n, n_steps, starts=starts)
 
 
-def _fit(rule, model, data, task):
-    return _fit_jit(rule, model, data, task)
-
-
 @eqx.filter_jit
-def _fit_jit(rule, model, data, task):
+def _fit(rule, model, data, task):
     model, _, info = rule.update(model, rule.init(model), envlib.flatten(data), task, jnp.int32(0))
     return model, info
 

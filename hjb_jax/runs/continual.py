@@ -29,10 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjb_jax import config as C
-from hjb_jax.element import env as envlib
 from hjb_jax.element import geometry
 from hjb_jax.element.robots import robot_to_dict
 from hjb_jax.learn.continual import Memory, memory_from_fit, merge
+from hjb_jax.runs.batches import last_epoch_batch
 from hjb_jax.storage import read_arrays, write_arrays, write_json
 
 MEMORY_FORMAT = 1
@@ -41,6 +41,8 @@ FIELDS = ("critic", "feature_sum", "count", "kept_x", "kept_xdot", "kept_cost", 
           "actor_cross", "actor_count", "discount", "R")
 WORKING_SET = 100_000  # rows per interior-point solve of the merge (measured: one round at 400,000 + 400,000)
 MERGE_TOL = 1e-5  # the fit's interior-point tolerance
+# metrics["posterior"] of a merged primitive
+MERGED_POSTERIOR = "not built (resume_from: the sequential posterior of a merged primitive is not built yet)"
 # trainer.subsolution keys that only steer the solver: they may differ between the runs
 SOLVER_KEYS = ("qp_iters", "actor_iters", "working_set", "working_rounds", "actor_cg_iters", "qp_dual_start")
 
@@ -110,25 +112,17 @@ def load_memory(d: Path) -> tuple[Memory, dict]:
     return mem, meta
 
 
-def batch_of_run(cfg: C.TrainConfig, built: C.Built):
-    """The flat transitions of the run's one epoch: its key ``split(PRNGKey(seed), 1)[0]`` (what
-    ``hjb_jax.learn.train.train`` draws for ``trainer.epochs=1``)."""
-    from hjb_jax.runs.pipeline import _exploration
-
-    t = cfg.trainer
-    key = jax.random.split(jax.random.PRNGKey(cfg.seed), t.epochs)[-1]
-    return envlib.flatten(_exploration(built.env, key, t.n_envs, t.n_steps))
-
-
 def memory_of_run(cfg: C.TrainConfig, built: C.Built, model) -> Memory:
     """The memory of a fresh run's fit (its one batch, drawn again from the epoch's key)."""
-    return memory_from_fit(model, batch_of_run(cfg, built), built.task, cfg.trainer.subsolution)
+    return memory_from_fit(model, last_epoch_batch(cfg, built), built.task, cfg.trainer.subsolution)
 
 
-def run_resume_from(cfg: C.TrainConfig, built: C.Built, out: Path, resolved: dict, t_start: float) -> dict:
-    """``resume_from=DIR``: merge this run's batch into the primitive and memory in ``DIR``."""
+def merge_run(cfg: C.TrainConfig, built: C.Built, out: Path):
+    """``resume_from=DIR``: merge this run's batch into the primitive and memory in ``DIR``.
+
+    Returns ``(model, history, extra metrics, merged memory, its batches' seeds)``; the pipeline
+    writes them like any run's (``hjb_jax.runs.pipeline.run``)."""
     from hjb_jax.primitive.core import PrimitiveLoadError, load_primitive
-    from hjb_jax.runs.pipeline import _finish, _History
 
     src = Path(cfg.resume_from)
     if not src.is_dir():
@@ -150,7 +144,7 @@ def run_resume_from(cfg: C.TrainConfig, built: C.Built, out: Path, resolved: dic
                       f"({meta['seeds']}): the same transitions are added twice", stacklevel=3)
     shutil.rmtree(out / "train_state", ignore_errors=True)
     t0 = time.perf_counter()
-    tr = batch_of_run(cfg, built)
+    tr = last_epoch_batch(cfg, built)
     jax.block_until_ready(tr)
     model, new_mem, info = merge(mem, prim.model, tr, built.task, s, working_set=WORKING_SET, tol=MERGE_TOL)
     jax.block_until_ready((model, new_mem))
@@ -161,10 +155,7 @@ def run_resume_from(cfg: C.TrainConfig, built: C.Built, out: Path, resolved: dic
     for k in ("qp_converged", "qp_gap", "qp_primal", "qp_iterations", "qp_rounds"):
         hist[k] = np.asarray([float(info[k])])
     hist["contacts"] = np.asarray([int(jnp.sum(tr.terminated))])
-    _History(out / "history.jsonl", 0).append(1, {k: v for k, v in hist.items() if isinstance(v, np.ndarray)})
     extra = {"resumed_from": str(src.absolute()), "merged_transitions": int(float(new_mem.count)),
              "merge_seconds": seconds, "merge_certified": bool(info["certified"]),
              "merge_kept_rows": int(info["kept_rows"]), "merge_actor_rms": float(info["actor_rms"])}
-    note = "not built (resume_from: the sequential posterior of a merged primitive is not built yet)"
-    return _finish(cfg, built, out, model, hist, resolved, t_start, skip_posterior=note, extra=extra,
-                   memory=new_mem, memory_seeds=[*meta["seeds"], int(cfg.seed)])
+    return model, hist, extra, new_mem, [*meta["seeds"], int(cfg.seed)]

@@ -26,6 +26,7 @@ from hjb_jax.primitive.core import Primitive, save_primitive
 from hjb_jax.reference.choice import Reference
 from hjb_jax.reference.exact import metrics as reference_metrics
 from hjb_jax.reference.exact import near_metrics
+from hjb_jax.runs.batches import exploration, last_epoch_batch
 from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_state
 
 
@@ -208,9 +209,12 @@ def run(cfg: C.TrainConfig, out_dir: str | Path | None = None, resolved: dict | 
     if cfg.env.start == "uncertainty":
         return _run_guided(cfg, built, out, resolved, t_start)
     if cfg.resume_from is not None:  # continual learning (hjb_jax.runs.continual)
-        from hjb_jax.runs.continual import run_resume_from
+        from hjb_jax.runs.continual import MERGED_POSTERIOR, merge_run
 
-        return run_resume_from(cfg, built, out, resolved, t_start)
+        model, hist, extra, memory, seeds = merge_run(cfg, built, out)
+        _History(out / "history.jsonl", 0).append(1, {k: v for k, v in hist.items() if isinstance(v, np.ndarray)})
+        return _finish(cfg, built, out, model, hist, resolved, t_start, skip_posterior=MERGED_POSTERIOR, extra=extra,
+                       memory=memory, memory_seeds=seeds)
     state, prev_seconds = _initial_state(cfg, out, built.model, built.rule, resolved)
     start = int(state.epoch)
     log = _History(out / "history.jsonl", start)
@@ -265,13 +269,6 @@ def make_primitive(built: C.Built, model) -> Primitive:
                      u_max=jnp.float32(built.u_max), kind=built.role, robot=built.env.robot)
 
 
-@eqx.filter_jit
-def _exploration(env, key, n_envs: int, n_steps: int):
-    """``n_envs x n_steps`` exploration transitions, leading shape ``(n_steps, n_envs)``: one compiled
-    program serves the last epoch's batch and the held-out one (same shapes)."""
-    return envlib.rollout_explore(env, key, n_envs, n_steps)
-
-
 def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None):
     """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``), or None.
 
@@ -297,11 +294,10 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
         return None
     t0 = time.perf_counter()
     if data is None:
-        key = jax.random.split(jax.random.PRNGKey(cfg.seed), t.epochs)[-1]
-        tr = envlib.flatten(_exploration(built.env, key, t.n_envs, t.n_steps))
+        tr = last_epoch_batch(cfg, built)
     else:
         tr = envlib.flatten(data)
-    held = _exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+    held = exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
     if t.subsolution.midpoint:
         tr = midpoints(tr)
     post = fit_posterior(model, tr, held, built.task, ps, built.env.domain_radius)
