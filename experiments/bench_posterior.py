@@ -43,7 +43,7 @@ def _posterior_again(cfg, out: Path) -> float:
 
     built, model = C.build(cfg), load_primitive(out).model
     t0 = time.perf_counter()
-    post = _posterior(cfg, built, model, {})
+    post, _ = _posterior(cfg, built, model, {})
     jax.block_until_ready(post)
     return time.perf_counter() - t0
 

@@ -31,7 +31,7 @@ from hjb_jax.runs.checkpoint import latest_meta, load_train_state, save_train_st
 
 
 def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None, eval_radius: float,
-                       key) -> dict:
+                       key, held=None) -> dict:
     """Errors against ``reference`` (when there is one) and the held-out HJB residual.
 
     Args:
@@ -39,7 +39,10 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         env_params: the exploration task (for the held-out transitions).
         reference: from ``hjb_jax.reference.choice.choose_reference`` (``None``: no reference).
         eval_radius: radius of the evaluation disc (outside the element).
-        key: PRNG key of the held-out transitions.
+        key: PRNG key of the held-out transitions (64 x 64 of them, drawn here).
+        held: held-out transitions (any leading shape) to read the residual on instead: the
+            pipeline passes the posterior's held-out batch, which it has drawn already, so that
+            no second exploration program compiles (measured 8.6 s of a tiny run on one core).
     """
     out: dict = {}
     if reference is not None and reference.robot is not None:
@@ -55,7 +58,10 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         out["band_points"] = int(out["band_points"])
     else:
         out["reference"] = "none"
-    out["hjb_residual"] = float(_held_out_residual(prim.model, env_params, key, prim.cost, prim.discount))
+    if held is None:
+        held = envlib.flatten(exploration(env_params, key, 64, 64))
+    out["hjb_residual"] = float(_residual(prim.model, envlib.flatten(held) if held.x.ndim > 2 else held,
+                                          prim.cost, prim.discount))
     return out
 
 
@@ -119,9 +125,8 @@ def _scaled_metrics(model, grid, Vr, ur, dist, L):
 
 
 @eqx.filter_jit
-def _held_out_residual(model, env_params, key, cost, discount):
-    """The Eq. (6) residual on 64 x 64 held-out exploration transitions."""
-    held = envlib.flatten(envlib.rollout_explore(env_params, key, 64, 64))
+def _residual(model, held, cost, discount):
+    """The Eq. (6) residual on flat held-out transitions (``hjb_jax.learn.diagnostics.hjb_residual``)."""
     return hjb_residual(model, held, cost, discount)
 
 
@@ -270,7 +275,8 @@ def make_primitive(built: C.Built, model) -> Primitive:
 
 
 def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None):
-    """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``), or None.
+    """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``) and the held-out
+    transitions it read (leading shape ``(T, E)``), or ``(None, None)``.
 
     The training transitions are those of the last epoch, drawn again from its key (the
     maximal subsolution of that epoch is the trained head); the held-out episodes, as many, come
@@ -285,13 +291,13 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
 
     t, ps = cfg.trainer, cfg.trainer.posterior
     if not ps.enabled or t.rule != "maximal_subsolution" or not isinstance(model, LinearHeads):
-        return None
+        return None, None
     if int(built.env.robot.state_dim) > 2:
         warnings.warn(f"trainer.posterior: not built for robot {built.env.robot.name!r} (state dimension "
                       f"{int(built.env.robot.state_dim)}: the banded covariance is built for 2-D states only); "
                       "the primitive has no value_std", stacklevel=3)
         info["posterior"] = "not built (state dimension > 2)"
-        return None
+        return None, None
     t0 = time.perf_counter()
     if data is None:
         tr = last_epoch_batch(cfg, built)
@@ -304,7 +310,7 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
     jax.block_until_ready(post)
     info.update({"posterior": "laplace+gap", "posterior_seconds": time.perf_counter() - t0,
                  "posterior_tau": float(post.tau), "posterior_noise_rms": float(post.noise_rms)})
-    return post
+    return post, held
 
 
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
@@ -321,9 +327,9 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
 
     jax.block_until_ready(model)
     prim = make_primitive(built, model)
-    post_info = {}
+    post_info, held = {}, None
     if skip_posterior is None:
-        post = _posterior(cfg, built, model, post_info, data)
+        post, held = _posterior(cfg, built, model, post_info, data)
     else:
         post = None
         if cfg.trainer.posterior.enabled:
@@ -334,7 +340,7 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     if post is not None:
         prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
-                                 jax.random.PRNGKey(cfg.seed + 10_007))
+                                 jax.random.PRNGKey(cfg.seed + 10_007), held=held)
     metrics.update(post_info)
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
