@@ -8,6 +8,8 @@ In one process:
   from the same run (``posterior_seconds``, compile included: the cost a single run pays), then
   the posterior again on the same data (compiled: the cost in a sweep of same-sized elements, or
   with ``HJB_JAX_CACHE``); each as a ratio to the training time;
+- the same posterior time over the training run less its own compile (``compile_seconds``): both
+  compiled, the cost in a sweep;
 - the jitted composer step with 8 car obstacles of that car primitive, ``risk.kappa = 0`` against
   ``risk.mode=margin`` and ``chance`` at ``kappa = 2``: medians of interleaved rounds, ratios to
   ``kappa = 0`` (issue 16's bar: <= 1.5x).
@@ -95,7 +97,11 @@ def main(argv=None) -> int:
             rows.append({"element": name, "train_seconds": m["train_seconds"],
                          "posterior_seconds": m["posterior_seconds"], "posterior_warm_seconds": warm,
                          "ratio_cold": m["posterior_seconds"] / m["train_seconds"],
-                         "ratio_warm": warm / m["train_seconds"], "value_rel_rmse": m["value_rel_rmse"],
+                         "ratio_warm": warm / m["train_seconds"],
+                         # both compiled: the training run less its own compile (metrics' compile_seconds)
+                         "train_compiled_seconds": m["train_seconds"] - m["compile_seconds"],
+                         "ratio_compiled": warm / (m["train_seconds"] - m["compile_seconds"]),
+                         "value_rel_rmse": m["value_rel_rmse"],
                          "value_coverage_1": m["value_coverage_1"], "value_coverage_2": m["value_coverage_2"],
                          "value_std_spearman": m["value_std_spearman"]})
             print(json.dumps(rows[-1]), flush=True)
