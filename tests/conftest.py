@@ -21,11 +21,12 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 os.environ.pop("HJB_JAX_CACHE", None)
 
 # One XLA compilation cache for the whole suite, in a fresh temporary directory: the controller
-# makes it before the xdist workers start, they and every CLI subprocess inherit it, and many
-# tests compile the same programs (a CI-sized fit, the composer step, the evaluation): measured on
-# a tiny `hjb-train` on one core, 88 s cold and 23 s with the programs cached. It starts empty on
-# every run, so each program still compiles once per suite and nothing outlives the run. A test
-# that counts compilations turns it off for itself (the `no_compilation_cache` fixture).
+# makes it before the xdist workers start, and they and every CLI subprocess inherit it, so a
+# program that several tests compile (a CI-sized fit, the composer step, the evaluation) compiles
+# once. Measured on a tiny `hjb-train` on one core: 88 s cold, 23 s with its programs cached; but
+# most of the suite's ~180 programs are distinct, so the suite as a whole gains little. It starts
+# empty on every run and is removed at exit. A test that counts compilations turns it off for
+# itself (the `no_compilation_cache` fixture).
 _OWNER = "_HJB_JAX_TEST_XLA_CACHE_OWNER"
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hjb_jax-tests-xla-")
