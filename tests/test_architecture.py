@@ -85,7 +85,7 @@ def test_public_names_are_reexported():
         assert callable(getattr(hjb_jax, name)), name
 
 
-def test_a_second_element_of_the_same_shapes_does_not_recompile(no_compilation_cache):
+def test_a_second_element_of_the_same_shapes_does_not_recompile():
     """The training program takes the element as an argument (make_train): training a second,
     different rectangle with the same budget compiles nothing, and the two results differ."""
     from hjb_jax import config as C

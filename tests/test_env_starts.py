@@ -1,7 +1,7 @@
 """The start law of ``hjb_jax.element.env.sample_state``: uniform in the training disc outside ``S``
 with probability ``1 - near_fraction``, else uniform in the band ``0 < d < near_band`` (in the
 disc). The expected figures are areas measured on a fine lattice of the disc, independently of
-the sampler's rounds and its smaller candidate disc for band starts."""
+how the sampler draws its candidates."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ N = 40_000
 
 
 def _areas(shape, radius, band, h=0.01):
-    """Lattice areas of ``S^c`` in the disc, of the band, and of the band's ``x > 0`` and its
-    "beyond the bounding box corner" parts (a shape-dependent split of the band)."""
+    """Lattice areas of ``S^c`` in the disc, of the band, of the band's ``x > 0`` half and of its
+    inner half ``d < band / 2`` (a start law bunched toward the boundary, or away, moves it)."""
     g = np.arange(-radius, radius + h / 2, h)
     X, Y = np.meshgrid(g, g, indexing="ij")
     p = np.stack([X.ravel(), Y.ravel()], 1)
@@ -26,7 +26,7 @@ def _areas(shape, radius, band, h=0.01):
     d = np.asarray(shape.sdf(jnp.asarray(p, jnp.float32)))
     out, inb = d > 0, (d > 0) & (d < band)
     return {"out": out.sum(), "band": inb.sum(), "band_right": (inb & (p[:, 0] > 0)).sum(),
-            "band_far": (inb & (np.linalg.norm(p, axis=1) > float(shape.bounding_radius()))).sum()}
+            "band_inner": (inb & (d < band / 2)).sum()}
 
 
 @pytest.mark.parametrize("shape", [Rectangle(4.0, 2.0), Rectangle(8.0, 0.4), Circle(1.0)],
@@ -45,9 +45,8 @@ def test_starts_follow_the_stated_law(shape, near):
     inb = d < band
     se = np.sqrt(p_band * (1 - p_band) / N) + 1e-9
     assert abs(inb.mean() - p_band) < 4.5 * se + 2e-3, (inb.mean(), p_band)
-    # uniform inside the band: its halves and its part past the bounding circle carry their area
-    xb = x[inb]
-    for frac, sel in ((a["band_right"] / a["band"], xb[:, 0] > 0),
-                      (a["band_far"] / a["band"], np.linalg.norm(xb, axis=1) > float(shape.bounding_radius()))):
+    # uniform inside the band: its x > 0 half and its inner half carry their share of its area
+    xb, db = x[inb], d[inb]
+    for frac, sel in ((a["band_right"] / a["band"], xb[:, 0] > 0), (a["band_inner"] / a["band"], db < band / 2)):
         se = np.sqrt(frac * (1 - frac) / len(xb)) + 1e-9
         assert abs(sel.mean() - frac) < 4.5 * se + 2e-3, (sel.mean(), frac)

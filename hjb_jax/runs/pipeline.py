@@ -40,7 +40,7 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         reference: from ``hjb_jax.reference.choice.choose_reference`` (``None``: no reference).
         eval_radius: radius of the evaluation disc (outside the element).
         key: PRNG key of the held-out transitions (64 x 64 of them, drawn here).
-        held: held-out transitions (any leading shape) to read the residual on instead: the
+        held: flat held-out transitions (N, ...) to read the residual on instead: the
             pipeline passes the posterior's held-out batch, which it has drawn already, so that
             no second exploration program compiles (measured 8.6 s of a tiny run on one core).
     """
@@ -60,8 +60,7 @@ def evaluate_primitive(prim: Primitive, env_params, reference: Reference | None,
         out["reference"] = "none"
     if held is None:
         held = envlib.flatten(exploration(env_params, key, 64, 64))
-    out["hjb_residual"] = float(_residual(prim.model, envlib.flatten(held) if held.x.ndim > 2 else held,
-                                          prim.cost, prim.discount))
+    out["hjb_residual"] = float(_residual(prim.model, held, prim.cost, prim.discount))
     return out
 
 
@@ -340,7 +339,8 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     if post is not None:
         prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
-                                 jax.random.PRNGKey(cfg.seed + 10_007), held=held)
+                                 jax.random.PRNGKey(cfg.seed + 10_007),
+                                 held=None if held is None else envlib.flatten(held))
     metrics.update(post_info)
     metrics.update({"train_seconds": float(hist["train_seconds"]), "env_steps": int(hist["env_steps"]),
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
