@@ -27,7 +27,7 @@ from hjb_jax.learn.rules import SubsolutionSettings, Task
 from hjb_jax.learn.subsolution import actor_linear, critic_qp, critic_qp_rows
 from hjb_jax.models.bspline import BSplineModel
 
-TOL = 1e-7  # interior-point tolerance of both solves (the fit's 1e-5 leaves V about 3e-4 from the optimum)
+TOL = 1e-9  # interior-point tolerance of both solves (see test_resume_from.TOL)
 RIDGE = 0.1  # the QP is nearly an LP: a firmer ridge than the fit's 1e-3 pins its optimum down closer
 
 
@@ -178,9 +178,14 @@ def test_merged_actor_is_the_batch_actor_on_the_union(case):
         mu_u = actor(mem, m64, _f64(new), t64, s.actor_cg_iters)
     ref = np.asarray(case["batch"].w_u)
     np.testing.assert_allclose(np.asarray(mu_u), ref, atol=1e-9 * np.max(np.abs(ref)))
-    # and end to end (the merged critic agrees to the QP's tolerance, so does the actor)
+    # and end to end: the merged actor is the union's actor of the merged critic (to round-off), so it
+    # agrees with the batch actor as far as the two critics agree at the QP's tolerance (the actor's
+    # target is linear in the critic head; measured up to 1.1e-4 of max |w_u| where V agreed to 1e-4)
     merged, _, _ = CL.merge(mem, case["fitted"], new, task, s, working_set=600, tol=TOL)
-    np.testing.assert_allclose(np.asarray(merged.w_u), ref, atol=1e-4 * np.max(np.abs(ref)))
+    with jax.enable_x64(True):
+        of_merged = actor(mem, _f64(merged), _f64(new), t64, s.actor_cg_iters)
+    np.testing.assert_allclose(np.asarray(merged.w_u), np.asarray(of_merged), atol=1e-6 * np.max(np.abs(ref)))
+    np.testing.assert_allclose(np.asarray(merged.w_u), ref, atol=3e-4 * np.max(np.abs(ref)))
     # the conjugate-gradient solve (the B-spline default) runs the batch's own iteration
     with jax.enable_x64(True):
         ref_cg = eqx.filter_jit(lambda m, tr, t: actor_linear(m, tr, t, 30, max_points=10**6)[0])(

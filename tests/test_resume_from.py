@@ -25,9 +25,11 @@ from hjb_jax.runs.pipeline import run
 
 ARGS = ["model.knot_spacing=0.8", "model.refine=1", "trainer.n_envs=100", "figures=false", "progress=false",
         "reference=none"]
-# Both solves at interior-point tolerance 1e-7 (the merge's MERGE_TOL, patched here): at the fit's
-# 1e-5 the QP, nearly an LP, leaves V ~3e-3 of max V from its optimum on either side.
-TOL = 1e-7
+# Both solves at interior-point tolerance 1e-9 (the merge's MERGE_TOL, patched here). The QP is nearly
+# an LP (ridge ~5e-3 of the objective's scale), so points within tol of the optimal objective lie
+# within about sqrt(2 tol / ridge) of the optimum: at the fit's 1e-5 that left V ~3e-3 of max V
+# from it on either side, at 1e-7 up to 1.5e-4 (measured on this union), over the 1e-4 bar below.
+TOL = 1e-9
 
 
 def _cfg(*extra):

@@ -142,22 +142,48 @@ def uniform_ball(key: PRNGKeyArray, radius, shape=()) -> Float[Array, "... 2"]:
     return jnp.stack([r * jnp.cos(th), r * jnp.sin(th)], -1)
 
 
-def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 64) -> Float[Array, " n"]:
+def sample_state(params: EnvParams, key: PRNGKeyArray, n_tries: int = 16, max_rounds: int = 8) -> Float[Array, " n"]:
     """A start state in the training domain, its position outside ``S`` (rejection sampling).
 
     The position is uniform in the disc with probability ``1 - near_fraction``, else uniform
     in the band ``0 < d < near_band`` intersected with the disc. Past the position, a periodic
     coordinate (a heading) is uniform on ``[-pi, pi)`` and the others (a relative velocity)
     uniform in the ball ``|x[2:]| <= speed_max``.
+
+    Candidates come ``n_tries`` at a time, uniform in the training disc, or for a band start in
+    the smaller disc of radius ``min(bounding radius + near_band, domain_radius)`` that holds the
+    band (the same uniform law on the band, accepted about half the time for the 4x2 rectangle
+    instead of a sixth); a round with no candidate accepted draws again, up to ``max_rounds``
+    rounds. Exact rejection sampling: only past the last round (probability below 1e-20 for the
+    default elements) does it take the last candidate outside ``S`` that it saw.
     """
-    k1, k2 = jax.random.split(key)
-    cand = uniform_ball(k1, params.domain_radius, (n_tries,))
-    d = params.shape.sdf(cand)
-    near = jax.random.uniform(k2, (), _F32) < params.near_fraction
-    ok = (d > 0.0) & (~near | (d < params.near_band))
-    ok_any = (d > 0.0)
-    idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(ok_any))
-    pos = cand[idx]
+    k_near, k_loop = jax.random.split(key)
+    near = jax.random.uniform(k_near, (), _F32) < params.near_fraction
+    radius = jnp.where(near, jnp.minimum(params.shape.bounding_radius() + params.near_band, params.domain_radius),
+                       params.domain_radius)
+
+    def draw(k):
+        cand = uniform_ball(k, radius, (n_tries,))
+        d = params.shape.sdf(cand)
+        ok = (d > 0.0) & (~near | (d < params.near_band))
+        return cand, ok, d > 0.0
+
+    def cond(c):
+        r, _, _, done, _ = c
+        return (r < max_rounds) & ~done
+
+    def body(c):
+        r, k, pos, _, fallback = c
+        k, sub = jax.random.split(k)
+        cand, ok, outside = draw(sub)
+        hit = jnp.any(ok)
+        pos = jnp.where(hit, cand[jnp.argmax(ok)], pos)
+        fallback = jnp.where(jnp.any(outside), cand[jnp.argmax(outside)], fallback)
+        return r + 1, k, pos, hit, fallback
+
+    zero = jnp.zeros(2, _F32)
+    _, _, pos, hit, fallback = jax.lax.while_loop(cond, body, (jnp.asarray(0), k_loop, zero, jnp.asarray(False), zero))
+    pos = jnp.where(hit, pos, fallback)
     robot = params.robot
     if robot.state_dim == 2:
         return pos

@@ -71,6 +71,23 @@ class IPMResult(NamedTuple):
     rounds: jax.Array = 1
 
 
+def newton_shift(H, P, n: int, reg: float, reg_cap: float):
+    """The diagonal shift added to the Newton matrix ``H = P + A^T W A`` before its Cholesky factor.
+
+    ``reg * trace(H) / n`` keeps the factor well conditioned as the weights ``W = y / s`` of the
+    binding rows grow toward the end of the path, but it grows with them (as ``1 / mu``) while the
+    directions that no binding row constrains see only ``P``: a shift above ``P``'s scale shrinks the
+    Newton step there, and the dual residual stops falling. That stalled the maximal-subsolution QP
+    of a 10,000-transition batch at a relative dual residual of 1.4e-4 whatever the iteration budget
+    (tolerance 1e-7; the shift reached 1e9 times ``trace(P) / n`` while the gap fell to 1e-30), and
+    biased the solution it stopped at (|z| 42.7 against 45.1 converged). So the shift is capped at
+    ``reg_cap * trace(P) / n`` (when ``P`` has a positive trace; otherwise uncapped).
+    """
+    shift = reg * trace(H) / n
+    scale = trace(P) / n
+    return jnp.where(scale > 0, jnp.minimum(shift, reg_cap * scale), shift)
+
+
 def _max_step(v, dv):
     """Largest a in (0, 1] with v + a dv >= 0 (v > 0)."""
     ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
@@ -79,7 +96,7 @@ def _max_step(v, dv):
 
 def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
              b: Float[Array, " M"], iters: int = 40, tol: float = 1e-5,
-             reg: float = 1e-9, dual_start: float = 1.0) -> IPMResult:
+             reg: float = 1e-9, dual_start: float = 1.0, reg_cap: float = 1e-4) -> IPMResult:
     """Solve the QP above (see module docstring). Pure, jittable, vmappable.
 
     Args:
@@ -102,6 +119,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
             maximal-subsolution QP's multipliers are small (they sum the rows to the mean feature
             vector): on the B-spline critic 1e-3 took 15 iterations where 1.0 took 20 to 22, to the
             same V (rectangle and car, 400,000 rows); the dense GP's took 19 either way.
+        reg_cap: the shift's cap relative to ``trace(P) / n`` (:func:`newton_shift`).
     """
     A = as_rows(A)
     if isinstance(P, BlockTridiag) != (A.band is not None):
@@ -121,7 +139,7 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
         rp = Az + s - b
         w = y / s
         H = P + A.normal(w)  # P must share the rows' storage (dense, or blocks of their band)
-        H = add_identity(H, reg * trace(H) / n)
+        H = add_identity(H, newton_shift(H, P, n, reg, reg_cap))
         solve_H = spd_solver(H)
 
         def solve(rc):
