@@ -1,0 +1,90 @@
+"""Policy evaluation by simulation, and the gap ``V - V^pi`` as an error indicator of a learned V.
+
+``V^pi(x)`` is the discounted cost that a primitive's own policy pays from ``x`` until it reaches
+the element, measured by stepping the simulator (the same ``hjb_jax.element.env.step`` that the
+exploration reads, so nothing about ``f`` or ``g`` is used). For any policy ``V^pi >= V*``, and for
+a near-optimal one the suboptimality ``V^pi - V*`` is second order in the policy's error. So
+
+    V - V*  =  (V - V^pi)  +  (V^pi - V*)
+
+splits the value's error into a part that can be measured without the exact solution (the *gap*
+``V - V^pi``) and a small part of one sign. Measured on the default B-spline primitives (static 4x2
+rectangle and the car at 0.8, seeds 0-2, 2026-12-24): the gap's magnitude ranks the true error
+with a Spearman correlation of 0.51 to 0.72, against -0.02 to 0.17 for the posterior's ``sigma_V``
+(docs/uncertainty.md, ``experiments/value_gap.py``).
+
+The episode ends at contact (the simulator's event detection: the last step is cut at the
+crossing, and only that fraction of the step is charged), or when it leaves the training disc or
+runs out of steps (``reached`` false: the gap is not defined there). Inputs are held for one step
+(zero-order hold), so ``V^pi`` is the cost of the policy sampled every ``dt``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from hjb_jax.element import env as envlib
+
+
+def evaluation_params(params: envlib.EnvParams, dt: float | None = None, u_bound: float = 10.0) -> envlib.EnvParams:
+    """``params`` for policy evaluation: the input ball centred at 0 with radius ``u_bound`` (wide
+    enough that a policy's inputs are not clipped; the exploration ball may be offset), and the
+    step ``dt`` when given."""
+    p = eqx.tree_at(lambda q: (q.u_bound, q.u_center), params,
+                    (jnp.asarray(u_bound, jnp.float32), jnp.zeros_like(params.u_center)))
+    return p if dt is None else eqx.tree_at(lambda q: q.dt, p, jnp.asarray(dt, jnp.float32))
+
+
+def policy_cost(params: envlib.EnvParams, policy: Callable, x0: Float[Array, " n"], n_steps: int,
+                discount: float) -> tuple[Float[Array, ""], Bool[Array, ""]]:
+    """``(V^pi(x0), reached)``: the discounted cost of ``policy`` from ``x0`` until contact.
+
+    Args:
+        params: the simulator (see :func:`evaluation_params`).
+        policy: ``(n,) -> (m,)``, the input at one state.
+        x0: (n,) start state, outside the element.
+        n_steps: most steps (static).
+        discount: lambda >= 0; each step of length ``h`` is charged ``C (1 - e^(-lambda h)) / lambda``
+            times the discount at its start (``C h`` at lambda = 0).
+
+    Returns:
+        ``J`` () and ``reached`` (): whether the episode ended in contact within ``n_steps``
+        without leaving the disc. Pure; vmap it over start states.
+    """
+    lam = jnp.asarray(discount, params.dt.dtype)
+
+    def body(carry, _):
+        x, J, disc, alive, reached = carry
+        # t = 0 at every step: the episode's own step limit is n_steps, not params.max_steps
+        state = envlib.EnvState(x=x, t=jnp.zeros((), jnp.int32), key=jax.random.PRNGKey(0))
+        _, tr = envlib.step(params, state, policy(x))
+        tau = jnp.where(tr.terminated, envlib._contact_fraction(params, x, tr.u), 1.0)
+        h = tau * params.dt
+        w = jnp.where(lam > 0, -jnp.expm1(-lam * h) / jnp.where(lam > 0, lam, 1.0), h)
+        J = J + jnp.where(alive, disc * tr.cost * w, 0.0)
+        reached = reached | (alive & tr.terminated)
+        alive = alive & ~(tr.terminated | tr.truncated)
+        return (tr.x_next, J, disc * jnp.exp(-lam * h), alive, reached), None
+
+    zero = jnp.zeros((), params.dt.dtype)
+    init = (x0, zero, zero + 1.0, jnp.asarray(True), jnp.asarray(False))
+    (_, J, _, _, reached), _ = jax.lax.scan(body, init, None, length=n_steps)
+    return J, reached
+
+
+def value_gap(model, params: envlib.EnvParams, x: Float[Array, "N n"], n_steps: int,
+              discount: float) -> tuple[Float[Array, " N"], Float[Array, " N"], Bool[Array, " N"]]:
+    """``(V - V^pi, V^pi, reached)`` at the states ``x`` (N, n) for a model with ``value`` (N, n) ->
+    (N,) and ``policy`` (N, n) -> (N, m) (a primitive's ``model``, or an exact one).
+
+    ``params`` as :func:`evaluation_params` gives it; ``n_steps`` must let the policy reach the
+    element from every state (``reached`` says where it did: elsewhere the gap is meaningless).
+    """
+    pol = lambda s: model.policy(s[None])[0]  # noqa: E731
+    J, reached = jax.vmap(lambda s: policy_cost(params, pol, s, n_steps, discount))(x)
+    return model.value(x) - J, J, reached

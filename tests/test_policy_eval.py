@@ -1,0 +1,80 @@
+"""Policy evaluation by simulation (``hjb_jax.learn.policy_eval``) against the closed forms of
+MATH.md section 4: the exact policy's simulated cost is Eq. (8) / (9), so the gap ``V - V^pi`` of the
+exact primitive vanishes; a wrong value shows in the gap; a worse policy pays more (``V^pi >= V*``)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_jax.element.cost import Cost
+from hjb_jax.element.dynamics import ElementDynamics
+from hjb_jax.element.env import EnvParams, uniform_ball
+from hjb_jax.element.geometry import Rectangle
+from hjb_jax.learn.policy_eval import evaluation_params, value_gap
+from hjb_jax.primitive.exact import exact_primitive
+
+SHAPE = Rectangle(4.0, 2.0)
+
+
+def _starts(n=300, seed=0):
+    x = np.asarray(uniform_ball(jax.random.PRNGKey(seed), 4.5, (4 * n,)))
+    return jnp.asarray(x[np.asarray(SHAPE.sdf(jnp.asarray(x))) > 0.05][:n])
+
+
+def _params(velocity, dt=0.02):
+    env = EnvParams(SHAPE, dynamics=ElementDynamics(velocity), cost=Cost(0.5), dt=0.1, domain_radius=5.5,
+                    u_bound=3.0, u_center=velocity)
+    return evaluation_params(env, dt=dt)
+
+
+# The car's V has a kink (two optimal contact points) that the policy, held for a step, crosses
+# back and forth: a first-order extra cost there (measured max |gap| 1.0% of max V at dt 0.02,
+# 0.25% at 0.005), so it is simulated at the finer step. Static: 1e-6 of max V at 0.02.
+@pytest.mark.parametrize("velocity,discount,dt", [((0.0, 0.0), 0.1, 0.02), ((0.0, 0.0), 0.0, 0.02),
+                                                  ((0.8, 0.0), 0.0, 0.005)])
+def test_the_exact_policy_pays_the_exact_value(velocity, discount, dt):
+    prim = exact_primitive(SHAPE, velocity, q=0.5, discount=discount)
+    x = _starts()
+    steps = int(16 / dt)
+    gap, J, reached = jax.jit(lambda m, p, s: value_gap(m, p, s, steps, discount))(prim.model, _params(velocity, dt), x)
+    gap, J, reached = map(np.asarray, (gap, J, reached))
+    V = np.asarray(prim.model.value(x))
+    assert reached.all()
+    assert np.max(np.abs(gap)) <= 4e-3 * np.max(V), (np.max(np.abs(gap)), np.max(V))
+
+
+def test_the_gap_sees_a_wrong_value_and_a_worse_policy_pays_more():
+    prim = exact_primitive(SHAPE, (0.0, 0.0), q=0.5, discount=0.1)
+    x = _starts(seed=1)
+    params = _params((0.0, 0.0))
+
+    class Lifted:  # V raised by a bump, u* kept: the gap is the bump
+        def value(self, s):
+            return prim.model.value(s) + 0.3 * jnp.exp(-jnp.sum((s - jnp.array([3.0, 1.0])) ** 2, -1))
+
+        def policy(self, s):
+            return prim.model.policy(s)
+
+    gap, _, reached = value_gap(Lifted(), params, x, 800, 0.1)
+    bump = 0.3 * np.exp(-np.sum((np.asarray(x) - [3.0, 1.0]) ** 2, -1))
+    np.testing.assert_allclose(np.asarray(gap), bump, atol=3e-3 * float(np.max(prim.model.value(x))))
+    assert bool(np.all(reached))
+
+    class Turned:  # u* turned by 25 degrees: reaches the element later, pays more
+        def value(self, s):
+            return prim.model.value(s)
+
+        def policy(self, s):
+            c, n = np.cos(0.44), np.sin(0.44)
+            u = prim.model.policy(s)
+            return jnp.stack([c * u[:, 0] - n * u[:, 1], n * u[:, 0] + c * u[:, 1]], -1)
+
+    gap, J, reached = map(np.asarray, value_gap(Turned(), params, x, 2000, 0.1))
+    V = np.asarray(prim.model.value(x))
+    ok = reached
+    assert ok.mean() > 0.9
+    assert np.all(J[ok] >= V[ok] - 3e-3 * V.max())  # V^pi >= V* for any policy
+    assert np.median(-gap[ok]) > 0.02 * V.max()      # and this one is clearly worse
