@@ -16,6 +16,14 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 # The opt-in compilation cache stays off in tests unless a test turns it on for its subprocess.
 os.environ.pop("HJB_JAX_CACHE", None)
 
+# The suite compiles some 180 distinct small programs, and XLA's compile is most of its time. A
+# lighter LLVM optimisation changes how those programs are compiled, not what they compute (no
+# fast-math either way). Measured 2026-12-24 (-n 2): the full suite took 12 min 15 s with it
+# against 14 min 4 s without (the same tree less 4 tests); the run-time-heavy tests (the tiny
+# robot runs) lose a little, the compile-bound ones gain. Subprocesses inherit it; a user's own
+# XLA_FLAGS win. Read when the backend starts, so it must be set before any test computes.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true")
+
 
 @pytest.fixture(scope="session")
 def small_cfg():
