@@ -14,6 +14,13 @@ element on the evaluation grid (the 0.1-spaced disc of radius 5 outside the elem
   ``s = sqrt(sigma_V^2 + gap^2)``.
 
 Points from which the policy does not reach the element in ``16 / dt`` steps are left out (counted).
+
+``--field N`` also asks whether a *stored* field of the gap could do the same, as ``value_std``
+would need (one basis evaluation per query, no rollout): ``|gap|`` at ``N`` fresh start states
+(the simulator's start law, 30% within 1 m of the element) is fitted by ridge least squares on a
+cubic B-spline of spacing ``--field-spacing``, and that field, evaluated on the grid, is compared
+with the error: its Spearman correlation, and its coverage at k = 1, 2 after one scale ``c`` read
+off the fitting states alone (the 68% quantile of ``|gap| / field`` there; no exact solution).
 """
 
 from __future__ import annotations
@@ -25,7 +32,33 @@ import sys
 import numpy as np
 
 
-def measure(directory: str, dt: float) -> dict:
+def gap_field(prim, env, params, steps: int, n: int, spacing: float, seed: int = 123):
+    """``(field, c)``: ``x (N, 2) -> field (N,)``, the ridge fit of ``|gap|`` at ``n`` fresh starts
+    on a B-spline of ``spacing``, and its scale ``c`` (the 68% quantile of ``|gap| / field`` there)."""
+    import jax
+    import jax.numpy as jnp
+
+    from hjb_jax.element import env as envlib
+    from hjb_jax.learn.policy_eval import value_gap
+    from hjb_jax.models.bspline import BSplineModel
+
+    starts = jax.vmap(lambda k: envlib.sample_state(env, k))(jax.random.split(jax.random.PRNGKey(seed), n))
+    gap, _, ok = jax.jit(lambda m, p, x: value_gap(m, p, x, steps, prim.discount))(prim.model, params, starts)
+    ok = np.asarray(ok)
+    X, y = np.asarray(starts)[ok], np.abs(np.asarray(gap))[ok]
+    basis = BSplineModel.on_disc(float(prim.domain_radius) + 0.1, spacing)
+    F = np.asarray(basis.critic_features(jnp.asarray(X)), np.float64)
+    G = F.T @ F
+    w = np.linalg.solve(G + 1e-3 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]), F.T @ y)
+
+    def field(x):
+        return np.maximum(np.asarray(basis.critic_features(jnp.asarray(x)), np.float64) @ w, 0.0)
+
+    c = float(np.quantile(y / np.maximum(field(X), 1e-12), 0.68))
+    return field, c
+
+
+def measure(directory: str, dt: float, field_n: int = 0, field_spacing: float = 0.3) -> dict:
     import jax
     from scipy.stats import spearmanr
 
@@ -42,7 +75,7 @@ def measure(directory: str, dt: float) -> dict:
     ref = choose_reference(prim.shape, prim.velocity, Cost(prim.cost.q), prim.discount)
     grid, Vr, _ = ref.on_grid(prim.shape, 5.0)
     env = EnvParams(prim.shape, dynamics=ElementDynamics(prim.velocity), cost=Cost(prim.cost.q),
-                    domain_radius=prim.domain_radius)
+                    domain_radius=prim.domain_radius, near_fraction=0.3, near_band=1.0)
     params = evaluation_params(env, dt=dt)
     steps = int(round(16.0 / dt))
     gap, J, reached = jax.jit(lambda m, p, x: value_gap(m, p, x, steps, prim.discount))(prim.model, params, grid)
@@ -66,6 +99,11 @@ def measure(directory: str, dt: float) -> dict:
     for name, s in scales.items():
         for k in (1, 2):
             out[f"coverage_{k}_{name}"] = float(np.mean(err[ok] <= k * s))
+    if field_n:
+        field, c = gap_field(prim, env, params, steps, field_n, field_spacing)
+        s = c * field(grid)
+        out.update({"field_spearman": float(spearmanr(s, err).correlation), "field_scale": c,
+                    "field_coverage_1": float(np.mean(err <= s)), "field_coverage_2": float(np.mean(err <= 2 * s))})
     return out
 
 
@@ -73,14 +111,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("primitives", nargs="+")
     ap.add_argument("--dt", type=float, default=0.01, help="simulation step of the policy evaluation (s)")
+    ap.add_argument("--field", type=int, default=0, metavar="N",
+                    help="also fit a stored field of |gap| from N rollouts at fresh starts (0: no)")
+    ap.add_argument("--field-spacing", type=float, default=0.3, help="that field's B-spline spacing")
     ap.add_argument("--json", help="write the figures here")
     a = ap.parse_args(argv)
     if not 0 < a.dt <= 0.1:
         ap.error(f"--dt must lie in (0, 0.1], got {a.dt}")
-    rows = [measure(d, a.dt) for d in a.primitives]
+    if a.field < 0 or not 0.1 <= a.field_spacing <= 2.0:
+        ap.error(f"--field must be >= 0 and --field-spacing in [0.1, 2] (got {a.field}, {a.field_spacing})")
+    rows = [measure(d, a.dt, a.field, a.field_spacing) for d in a.primitives]
     keys = ["value_rel_rmse", "policy_value_rel_rmse", "suboptimality_median", "suboptimality_max",
             "gap_spearman", "sigma_spearman", "coverage_1_gap", "coverage_2_gap",
-            "coverage_1_sigma", "coverage_2_sigma", "coverage_1_both", "coverage_2_both", "not_reached"]
+            "coverage_1_sigma", "coverage_2_sigma", "coverage_1_both", "coverage_2_both", "not_reached",
+            "field_spearman", "field_scale", "field_coverage_1", "field_coverage_2"]
     print("| primitive | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 1) + "|")
     for r in rows:
