@@ -1,7 +1,7 @@
 """Diagnostic: Eq. (11) rows corrected by the learned pair's own HJB residual, in the dense crossing.
 
     python experiments/residual_rows.py --goal GOAL_DIR --car CAR_DIR [--mode transitions|model|none]
-        [--seeds 0 1 2] [--episodes 200] [--spacing 0.3] [--transitions 400000]
+        [--seeds 0 1 2] [--episodes 200] [--spacing 0.3] [--transitions 400000] [OVERRIDES ...]
 
 Eq. (11) predicts ``Vdot(u)`` of each obstacle primitive model-free, through the HJB equality
 ``C(u*) + grad V . (f + g u*) - lambda V = 0``. For a learned pair ``(V, u*)`` that equality has a
@@ -130,6 +130,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--spacing", type=float, default=0.3)
     ap.add_argument("--transitions", type=int, default=400_000)
+    ap.add_argument("overrides", nargs="*", help="extra hjb-compose overrides (e.g. deadlock=tangent)")
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.transitions < 1000 or not 0.1 <= a.spacing <= 2.0:
         ap.error("--episodes >= 1, --transitions >= 1000 and --spacing in [0.1, 2] are required")
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
     rows = []
     for seed in a.seeds:
         cfg, d = compose_config(DENSE + [f"episodes={a.episodes}", f"goal={a.goal}", f"obstacle={a.car}",
-                                         f"seed={seed}", f"out_dir=outputs/residual_rows/{a.mode}-s{seed}"])
+                                         f"seed={seed}", f"out_dir=outputs/residual_rows/{a.mode}-s{seed}",
+                                         *a.overrides])
         m = run_compose(cfg, resolved=d)
         row = {"mode": a.mode, "seed": seed, **{k: m[k] for k in (
             "success_rate", "collision_rate", "timeout_rate", "cbf_violation_rate", "min_clearance")}}
