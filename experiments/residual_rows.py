@@ -46,7 +46,7 @@ def residual_field(car, n_transitions: int, spacing: float, seed: int = 777):
     from hjb_jax import config as C
     from hjb_jax.cli.train import train_config
     from hjb_jax.element import env as envlib
-    from hjb_jax.models.bspline import BSplineModel
+    from hjb_jax.learn.policy_eval import fit_field
     from hjb_jax.runs.batches import exploration
 
     v = [float(a) for a in np.asarray(car.velocity)]
@@ -58,13 +58,9 @@ def residual_field(car, n_transitions: int, spacing: float, seed: int = 777):
     m = car.model
     adv = tr.cost + jnp.sum(m.grad_value(tr.x) * tr.xdot, -1) - float(car.discount) * m.value(tr.x)
     r = np.asarray(adv - 0.5 * jnp.sum((tr.u - m.policy(tr.x)) ** 2, -1))
-    basis = BSplineModel.on_disc(float(car.domain_radius) + 0.1, spacing)
-    F = np.asarray(basis.critic_features(tr.x), np.float64)
-    G = F.T @ F
-    w = np.linalg.solve(G + 1e-3 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]), F.T @ np.minimum(r, 0.0))
-    wj = jnp.asarray(w, jnp.float32)
+    field = fit_field(np.asarray(tr.x), np.minimum(r, 0.0), float(car.domain_radius) + 0.1, spacing)
     print(f"  {len(r):,} transitions: r < -0.05 on {np.mean(r < -0.05):.3f}, median r {np.median(r):.4f}", flush=True)
-    return lambda x: jnp.minimum(basis.critic_features(x) @ wj, 0.0)
+    return lambda x: jnp.minimum(field.value(x), 0.0)
 
 
 def model_residual(car):

@@ -39,20 +39,16 @@ def gap_field(prim, env, params, steps: int, n: int, spacing: float, seed: int =
     import jax.numpy as jnp
 
     from hjb_jax.element import env as envlib
-    from hjb_jax.learn.policy_eval import value_gap
-    from hjb_jax.models.bspline import BSplineModel
+    from hjb_jax.learn.policy_eval import fit_field, value_gap
 
     starts = jax.vmap(lambda k: envlib.sample_state(env, k))(jax.random.split(jax.random.PRNGKey(seed), n))
     gap, _, ok = jax.jit(lambda m, p, x: value_gap(m, p, x, steps, prim.discount))(prim.model, params, starts)
     ok = np.asarray(ok)
     X, y = np.asarray(starts)[ok], np.abs(np.asarray(gap))[ok]
-    basis = BSplineModel.on_disc(float(prim.domain_radius) + 0.1, spacing)
-    F = np.asarray(basis.critic_features(jnp.asarray(X)), np.float64)
-    G = F.T @ F
-    w = np.linalg.solve(G + 1e-3 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]), F.T @ y)
+    fitted = fit_field(X, y, float(prim.domain_radius) + 0.1, spacing)
 
     def field(x):
-        return np.maximum(np.asarray(basis.critic_features(jnp.asarray(x)), np.float64) @ w, 0.0)
+        return np.maximum(np.asarray(fitted.value(jnp.asarray(x)), np.float64), 0.0)
 
     c = float(np.quantile(y / np.maximum(field(X), 1e-12), 0.68))
     return field, c

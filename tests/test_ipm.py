@@ -139,8 +139,8 @@ def test_the_dual_residual_converges_where_only_P_holds_some_weights():
     """The shift relative to ``trace(H)`` grew past ``P`` near the end of the path and left the
     dual residual of the unbounded-by-rows directions where it was (the maximal-subsolution QP of a
     10,000-transition batch stalled at 1.4e-4 at tolerance 1e-7). Capped, it falls to 5e-11 to
-    1.4e-10 on these three problems (measured); uncapped it stops at 5e-8 to 1.9e-7, a thousand times
-    higher, converged by the 1e2 tol bound but biased."""
+    1.4e-10 on these three problems (measured); uncapped it stops at 5e-8 to 1.9e-7, 860 to 3,500
+    times higher, converged by the 1e2 tol bound but biased."""
     old_residuals, new_residuals = [], []
     for seed in range(3):
         P, c, A, b = _free_directions_problem(seed)

@@ -78,3 +78,23 @@ def test_the_gap_sees_a_wrong_value_and_a_worse_policy_pays_more():
     assert ok.mean() > 0.9
     assert np.all(J[ok] >= V[ok] - 3e-3 * V.max())  # V^pi >= V* for any policy
     assert np.median(-gap[ok]) > 0.02 * V.max()      # and this one is clearly worse
+
+
+def test_fit_field_recovers_a_smooth_field_and_equals_the_dense_solve():
+    """``fit_field`` (sparse design matrix) against the dense normal equations on the same basis, and
+    against the function it samples; bad input is refused naming what is wrong."""
+    from hjb_jax.learn.policy_eval import fit_field
+
+    x = np.asarray(uniform_ball(jax.random.PRNGKey(3), 4.5, (20000,)))
+    f = lambda p: np.sin(p[:, 0]) + 0.5 * p[:, 1]  # noqa: E731
+    field = fit_field(x, f(x), 5.0, 0.5)
+    held = np.asarray(uniform_ball(jax.random.PRNGKey(4), 4.0, (2000,)))
+    assert np.max(np.abs(np.asarray(field.value(jnp.asarray(held))) - f(held))) < 0.02
+    F = np.asarray(field.critic_features(jnp.asarray(x)), np.float64)
+    G = F.T @ F
+    w = np.linalg.solve(G + 1e-3 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]), F.T @ f(x))
+    np.testing.assert_allclose(np.asarray(field.w_v), w, atol=1e-4 * np.abs(w).max())
+    with pytest.raises(ValueError, match="one value per point"):
+        fit_field(x, f(x)[:-1], 5.0, 0.5)
+    with pytest.raises(ValueError, match="finite"):
+        fit_field(x, np.full(len(x), np.nan), 5.0, 0.5)

@@ -257,6 +257,13 @@ def step(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
         ``(next_state, transition)``. ``next_state`` has *not* been reset; use
         ``auto_reset`` (or ``step_auto_reset``) to start a new episode on ``done``.
     """
+    nxt, tr, _ = step_timed(params, state, u)
+    return nxt, tr
+
+
+def step_timed(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
+    """:func:`step`, also returning the fraction ``tau`` in (0, 1] of ``dt`` that the step lasted
+    (below 1 only when it ends in contact): ``(next_state, transition, tau)``."""
     robot = params.robot
     u = clip_input(params, u)
     x_next = params.dynamics.integrate(state.x, u, params.dt)
@@ -274,7 +281,7 @@ def step(params: EnvParams, state: EnvState, u: Float[Array, " m"]):
     xdot = robot.displacement(x_next, state.x) / (tau * params.dt)
     tr = Transition(x=state.x, u=u, xdot=xdot, x_next=x_next,
                     cost=params.cost(state.x, u), terminated=terminated, truncated=truncated)
-    return EnvState(x=x_next, t=t, key=state.key), tr
+    return EnvState(x=x_next, t=t, key=state.key), tr, tau
 
 
 def _contact_fraction(params: EnvParams, x, u, iters: int = 20):

@@ -200,7 +200,8 @@ def solve_qp(P: Float[Array, "n n"], c: Float[Array, " n"], A,
 
 def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], size: int, rounds: int = 8,
                          iters: int = 40, tol: float = 1e-5, reg: float = 1e-9,
-                         priority: Float[Array, " M"] | None = None, dual_start: float = 1.0) -> IPMResult:
+                         priority: Float[Array, " M"] | None = None, dual_start: float = 1.0,
+                         reg_cap: float = 1e-4) -> IPMResult:
     """The QP of :func:`solve_qp` by constraint generation on a working set of ``size`` rows.
 
     Few of the rows bind at the solution (the maximal-subsolution QP of a 400,000-transition
@@ -214,7 +215,7 @@ def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], siz
     multipliers of the other rows are zero), so the answer is the full solve's, to tolerance.
 
     Args:
-        P, c, A, b, iters, tol, reg, dual_start: as :func:`solve_qp` (``iters`` per round).
+        P, c, A, b, iters, tol, reg, dual_start, reg_cap: as :func:`solve_qp` (``iters`` per round).
         size: working-set rows (static). ``size >= M`` solves the whole QP at once.
         rounds: most rounds (static).
         priority: (M,) score of the rows for the first working set (highest first); default
@@ -228,14 +229,15 @@ def solve_qp_working_set(P, c: Float[Array, " n"], A, b: Float[Array, " M"], siz
     A = as_rows(A)
     M = b.shape[0]
     if size >= M:
-        return solve_qp(P, c, A, b, iters=iters, tol=tol, reg=reg)
+        return solve_qp(P, c, A, b, iters=iters, tol=tol, reg=reg, reg_cap=reg_cap)
     # Unit rows: a violation is a distance in z. Absolute, not relative to |b|_inf as inside
     # solve_qp: one row of tiny norm has a huge b, and a relative bound let the other rows
     # stay violated by 1e-2 (V 0.6% off the full solve's on the static rectangle).
     bound = tol
 
     def solve(idx):
-        return solve_qp(P, c, A.take(idx), b[idx], iters=iters, tol=tol, reg=reg, dual_start=dual_start)
+        return solve_qp(P, c, A.take(idx), b[idx], iters=iters, tol=tol, reg=reg, dual_start=dual_start,
+                        reg_cap=reg_cap)
 
     def cond(carry):
         r, _, _, v, _ = carry

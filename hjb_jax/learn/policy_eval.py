@@ -10,8 +10,9 @@ a near-optimal one the suboptimality ``V^pi - V*`` is second order in the policy
 splits the value's error into a part that can be measured without the exact solution (the *gap*
 ``V - V^pi``) and a small part of one sign. Measured on the default B-spline primitives (static 4x2
 rectangle and the car at 0.8, seeds 0-2, 2026-12-24): the gap's magnitude ranks the true error
-with a Spearman correlation of 0.51 to 0.72, against -0.02 to 0.17 for the posterior's ``sigma_V``
-(docs/uncertainty.md, ``experiments/value_gap.py``).
+with a Spearman correlation of 0.56 to 0.74, against -0.02 to 0.17 for the posterior's ``sigma_V``
+(docs/uncertainty.md, ``experiments/value_gap.py``); stored as a field (:func:`fit_field`), 0.52
+to 0.71.
 
 The episode ends at contact (the simulator's event detection: the last step is cut at the
 crossing, and only that fraction of the step is charged), or when it leaves the training disc or
@@ -26,9 +27,11 @@ from typing import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from hjb_jax.element import env as envlib
+from hjb_jax.models.bspline import BSplineModel
 
 
 def evaluation_params(params: envlib.EnvParams, dt: float | None = None, u_bound: float = 10.0) -> envlib.EnvParams:
@@ -62,8 +65,7 @@ def policy_cost(params: envlib.EnvParams, policy: Callable, x0: Float[Array, " n
         x, J, disc, alive, reached = carry
         # t = 0 at every step: the episode's own step limit is n_steps, not params.max_steps
         state = envlib.EnvState(x=x, t=jnp.zeros((), jnp.int32), key=jax.random.PRNGKey(0))
-        _, tr = envlib.step(params, state, policy(x))
-        tau = jnp.where(tr.terminated, envlib._contact_fraction(params, x, tr.u), 1.0)
+        _, tr, tau = envlib.step_timed(params, state, policy(x))
         h = tau * params.dt
         w = jnp.where(lam > 0, -jnp.expm1(-lam * h) / jnp.where(lam > 0, lam, 1.0), h)
         J = J + jnp.where(alive, disc * tr.cost * w, 0.0)
@@ -88,3 +90,28 @@ def value_gap(model, params: envlib.EnvParams, x: Float[Array, "N n"], n_steps: 
     pol = lambda s: model.policy(s[None])[0]  # noqa: E731
     J, reached = jax.vmap(lambda s: policy_cost(params, pol, s, n_steps, discount))(x)
     return model.value(x) - J, J, reached
+
+
+def fit_field(x: Float[ArrayLike, "N 2"], y: Float[ArrayLike, " N"], radius: float, spacing: float,
+              ridge: float = 1e-3) -> BSplineModel:
+    """A smooth field of ``y`` over the plane: ridge least squares on a cubic B-spline over the disc
+    of ``radius``, at node ``spacing``; its ``value(x)`` (N, 2) -> (N,) reads the field (one basis
+    evaluation per point, jittable). ``ridge`` is relative to the Gram matrix's mean diagonal.
+
+    The design matrix is kept sparse (each point touches 16 of the ``n`` weights), so 400,000
+    points on 1,681 weights need a few MB rather than the 5 GB of its dense form; only the
+    ``n x n`` Gram matrix is dense (float64 on the host: a one-off fit, not a hot path).
+    """
+    import scipy.sparse as sp
+
+    basis = BSplineModel.on_disc(radius, spacing)
+    idx, vals = (np.asarray(a) for a in basis.local_features(jnp.asarray(x, jnp.float32)))
+    y = np.asarray(y, np.float64)
+    if idx.shape[0] != y.shape[0] or not np.all(np.isfinite(y)):
+        raise ValueError(f"fit_field: y must be finite with one value per point (got {y.shape[0]} values "
+                         f"for {idx.shape[0]} points)")
+    rows = np.repeat(np.arange(idx.shape[0]), idx.shape[1])
+    F = sp.csr_matrix((vals.ravel().astype(np.float64), (rows, idx.ravel())), shape=(idx.shape[0], basis.n_basis))
+    G = (F.T @ F).toarray()
+    G[np.diag_indices_from(G)] += ridge * np.trace(G) / G.shape[0]
+    return basis.with_heads(critic_head=jnp.asarray(np.linalg.solve(G, F.T @ y), jnp.float32))
