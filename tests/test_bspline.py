@@ -199,6 +199,11 @@ def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
     again = metrics(*prim.model.value_policy(grid), Vr, ur)
     assert float(again["value_rel_rmse"]) == pytest.approx(m["value_rel_rmse"], rel=1e-4)
     assert float(again["policy_cosine"]) == pytest.approx(m["policy_cosine"], rel=1e-5)
+    # the row residual's field (trainer.row_residual, on by default), fitted on 40,000 held-out
+    # transitions and stored: <= 0 where it is read, and saved with the primitive
+    assert m["row_residual_transitions"] == 40_000 and prim.row_residual is not None
+    corr = np.asarray(prim.row_correction(grid))
+    assert np.all(corr <= 0.0) and np.all(np.isfinite(corr)) and corr.min() < 0.0
 
 
 def test_thin_data_is_warned_and_recorded(tmp_path):

@@ -3,7 +3,8 @@
     hjb-compose goal=DIR obstacle=DIR [library=LIB] [controller=learned|exact|oracle] [episodes=100] [seed=0]
                 [p=..] [c=..] [V_min=..] [scenario=street_crossing] [scenario.car_speed=..]
                 [robot=single_integrator|unicycle|double_integrator] [robot.r_omega=0.1]
-                [scenario.start_heading=RAD] [risk.kappa=K] [risk.mode=margin|chance] [out_dir=DIR]
+                [scenario.start_heading=RAD] [risk.kappa=K] [risk.mode=margin|chance] [row_residual=true]
+                [out_dir=DIR]
 
     hjb-compose scenario=crowd|clutter|doorway goal=DIR ['people=[DIR,...]'] ['obstacles=[DIR,...]'] [wall=DIR]
                 [noise.position=0.05] [noise.velocity=..] [noise.actuation=..]
@@ -16,7 +17,10 @@ composer's ``clearance``, ``c`` and ``deadlock`` for the scene. ``noise.*`` pert
 element positions and velocities and the applied input (standard deviations, every step).
 ``risk.kappa > 0`` tightens every obstacle row by the primitive's posterior (``margin``: ``V_min``
 raised by ``kappa sigma_V``; ``chance``: the row's linearised std, read at the goal's input;
-docs/uncertainty.md); 0, the default, is the rows of Eq. (11) exactly.
+docs/uncertainty.md); 0, the default, is the rows of Eq. (11) exactly. ``row_residual=true`` adds
+to each obstacle row the negative part of its primitive's own HJB residual, fitted on held-out
+transitions at training (``hjb_jax.learn.row_residual``): model-free, and never looser than
+Eq. (11) (docs/composition.md).
 
 ``robot`` is the agent's robot (the single integrator by default); learned primitives must
 have been trained for it. The unicycle starts facing ``scenario.start_heading`` (default:

@@ -127,6 +127,9 @@ class Composer(eqx.Module):
         risk_kappa: static ``kappa >= 0`` of the risk-aware rows (:func:`_risk_rows`; 0: off, the
             rows of Eq. (11) exactly).
         risk_mode: static ``margin`` or ``chance``.
+        row_residual: static; add each obstacle primitive's ``row_correction(x)`` (the fitted
+            negative part of its row's HJB residual, ``hjb_jax.learn.row_residual``) to the
+            offset of its row (False: the rows of Eq. (11) exactly).
     """
 
     robot: Robot
@@ -150,6 +153,7 @@ class Composer(eqx.Module):
     positional: bool = eqx.field(static=True, default=False)  # the input is a world-frame planar vector
     risk_kappa: float = eqx.field(static=True, default=0.0)
     risk_mode: str = eqx.field(static=True, default="margin")
+    row_residual: bool = eqx.field(static=True, default=False)
 
     def step(self, agent_state: Float[ArrayLike, " n"], element_positions: Float[ArrayLike, "J 2"]
              ) -> tuple[Float[Array, " m"], ComposeInfo]:
@@ -231,7 +235,7 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                   V_min: float = 0.6, u_max: float | None = None, domain_margin: float = 1.0,
                   pullback: float = 0.6, v_floor: float = 1e-6, sign: int = 1,
                   clearance: float | None = None, deadlock: str = "none", risk_kappa: float = 0.0,
-                  risk_mode: str = "margin") -> Composer:
+                  risk_mode: str = "margin", row_residual: bool = False) -> Composer:
     """Pack a validated scene into a :class:`Composer` (not jittable: reads concrete values).
 
     The defaults were tuned for GP primitives from the default trainer (q = 0.5,
@@ -269,6 +273,11 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         risk_kappa: ``kappa >= 0``: tighten each obstacle's row by its primitive's uncertainty
             (:func:`_risk_rows`; every obstacle primitive needs a posterior). 0 (default): off.
         risk_mode: ``margin`` (``V_min + kappa sigma_V``) or ``chance`` (the row's own Gaussian).
+        row_residual: tighten each obstacle's row by ``min(r(x), 0)``, the learned pair's HJB
+            residual fitted on held-out transitions at training (``Primitive.row_correction``;
+            every obstacle primitive needs one: ``trainer.row_residual.enabled``). Where
+            ``r < 0`` Eq. (11) over-predicts ``Vdot`` and ``h`` can fall below 0 with no row
+            violated; the corrected row is never looser than Eq. (11). False (default): off.
     """
     goals = [e for e in elements if e.role == "goal"]
     if not (math.isfinite(risk_kappa) and risk_kappa >= 0.0):
@@ -318,6 +327,15 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
             if e.primitive.posterior is None:
                 raise ValueError(f"{nm}: risk.kappa > 0 needs primitives with a posterior (trained with "
                                  "trainer.posterior.enabled=true); this one has none")
+    if row_residual:
+        for j, e in enumerate(obstacles):
+            nm = e.name or f"obstacle {j}"
+            if isinstance(e.primitive, SpeedFamily):
+                raise ValueError(f"{nm}: row_residual=true reads each primitive's stored residual; a speed family has "
+                                 "no single one (use row_residual=false with speed families)")
+            if e.primitive.row_residual is None:
+                raise ValueError(f"{nm}: row_residual=true needs primitives with a stored row residual (trained "
+                                 "with trainer.row_residual.enabled=true, the default); this one has none")
     by_prim: dict[int, list[int]] = {}
     for j, e in enumerate(obstacles):
         by_prim.setdefault(id(e.primitive), []).append(j)
@@ -354,6 +372,7 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
                     pullback=f32(pullback), scale=scale, unscale=unscale,
                     n_obstacles=len(obstacles), v_floor=float(v_floor), sign=int(sign), scaled=bool(scaled),
                     deadlock=deadlock, positional=positional, risk_kappa=float(risk_kappa), risk_mode=risk_mode,
+                    row_residual=bool(row_residual),
                     moving=tuple(isinstance(e.primitive, SpeedFamily) or
                                  bool(np.linalg.norm(np.asarray(e.primitive.velocity, float)) > 0) for e in obstacles))
 
@@ -579,6 +598,8 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         else:
             a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                                   composer.sign)
+        if composer.row_residual:
+            b = b + prim.row_correction(x)
         a = from_element_frame(robot, a_loc, grp.heading)
         ok = jnp.isfinite(b)
         for k in range(m):

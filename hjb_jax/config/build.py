@@ -150,6 +150,18 @@ def _gp(cfg: TrainConfig) -> GPModel:
                    jitter=m.jitter)
 
 
+def _state_axes(cfg: TrainConfig, robot: Robot, position_spacing: float) -> tuple[list, list]:
+    """``(bounds, spacings)`` of a B-spline on the robot's state: the training box in position at
+    ``position_spacing``, then a heading (periodic, ``model.heading_spacing``) or a relative
+    velocity (``env.speed_max``, ``model.speed_spacing``) per further axis."""
+    r, m = float(cfg.env.domain_radius), cfg.model
+    bounds, spacings = [(-r, r), (-r, r)], [position_spacing] * 2
+    for per in robot.periodic[2:]:
+        bounds.append((-math.pi, math.pi) if per else (-cfg.env.speed_max, cfg.env.speed_max))
+        spacings.append(m.heading_spacing if per else m.speed_spacing)
+    return bounds, spacings
+
+
 def _bspline(cfg: TrainConfig) -> BSplineModel:
     """The untrained B-spline of ``cfg.model``'s B-spline fields, on the robot's state axes."""
     m = cfg.model
@@ -166,13 +178,23 @@ def _bspline(cfg: TrainConfig) -> BSplineModel:
         warp = Warp(lo, hi, m.refine_width, m.refine)
     if d == 2 and m.degree == 3:
         return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
-    r = float(cfg.env.domain_radius)
-    bounds, spacings = [(-r, r), (-r, r)], [m.knot_spacing] * 2
-    for per in robot.periodic[2:]:
-        bounds.append((-math.pi, math.pi) if per else (-cfg.env.speed_max, cfg.env.speed_max))
-        spacings.append(m.heading_spacing if per else m.speed_spacing)
+    bounds, spacings = _state_axes(cfg, robot, m.knot_spacing)
     return BSplineModel.on_axes(bounds, spacings, robot.periodic, smoothness=m.smoothness, warp=warp,
                                 degree=m.degree)
+
+
+def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
+    """The untrained cubic B-spline (one head) of the stored row residual
+    (``trainer.row_residual``, :func:`hjb_jax.learn.row_residual.fit_row_residual`): the disc of
+    the training domain at ``trainer.row_residual.spacing`` for a 2-D state; for a robot's
+    further axes, the critic's own heading and speed axes (``model.heading_spacing``,
+    ``model.speed_spacing``; a heading is periodic). No warp: the field is smooth."""
+    rr = cfg.trainer.row_residual
+    robot = build_robot(cfg)
+    if int(robot.state_dim) == 2:
+        return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1)
+    bounds, spacings = _state_axes(cfg, robot, rr.spacing)
+    return BSplineModel.on_axes(bounds, spacings, robot.periodic, m=1)
 
 
 def build_model(cfg: TrainConfig, key=None) -> ValueModel:

@@ -70,6 +70,7 @@ class ComposeConfig:
     V_min: float = 0.6
     clearance: Optional[float] = None
     deadlock: str = "none"  # none | tangent (hjb_jax.compose.composer._tangent_goal)
+    row_residual: bool = False  # tighten each obstacle row by its primitive's stored HJB residual (learned only)
     domain_margin: float = 1.0
     pullback: float = 0.6
     oracle_margin: float = 0.05
@@ -157,6 +158,11 @@ def validate_compose(cfg: ComposeConfig) -> ComposeConfig:
     check_nonneg("risk.kappa", cfg.risk.kappa)
     if cfg.risk.mode not in ("margin", "chance"):
         raise ConfigError(f"risk.mode must be margin or chance (got {cfg.risk.mode!r})")
+    if not isinstance(cfg.row_residual, bool):
+        raise ConfigError(f"row_residual must be true or false (got {cfg.row_residual!r})")
+    if cfg.row_residual and cfg.controller != "learned":
+        raise ConfigError(f"row_residual=true reads the learned primitives' stored residuals; controller="
+                          f"{cfg.controller} has none (its rows are exact, or model-based: use row_residual=false)")
     if cfg.risk.kappa > 0 and cfg.controller != "learned":
         raise ConfigError(f"risk.kappa > 0 reads the learned primitives' posteriors; controller={cfg.controller} "
                           "has none (use risk.kappa=0)")

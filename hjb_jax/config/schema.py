@@ -16,6 +16,7 @@ from typing import Any, Optional
 
 from hjb_jax.checks import ConfigError
 from hjb_jax.learn.posterior import PosteriorSettings
+from hjb_jax.learn.row_residual import RowResidualSettings
 from hjb_jax.learn.rules import DistillSettings, FirstOrderSettings, SubsolutionSettings
 
 RULES = ("maximal_subsolution", "distill", "adam", "sgd", "ppo", "sb3_ppo")
@@ -137,7 +138,9 @@ class TrainerConfig:
     ``rule``: maximal_subsolution (``subsolution``) | distill (``subsolution`` for
     the kernel-basis solve, then ``distill``) | adam, sgd (``first_order``) |
     ppo, sb3_ppo (``ppo``). Settings of the rules not chosen are ignored. ``posterior``: the error
-    bars built after a maximal-subsolution fit (``hjb_jax.learn.posterior``). ``keep_memory``: also
+    bars built after a maximal-subsolution fit (``hjb_jax.learn.posterior``). ``row_residual``: the
+    field of the Eq. (11) row's residual stored for ``hjb-compose row_residual=true``
+    (``hjb_jax.learn.row_residual``). ``keep_memory``: also
     write the fit's :class:`hjb_jax.learn.continual.Memory` next to the primitive (``memory/`` and
     ``memory.json``; 118.6 MB at the default B-spline budget), which ``resume_from`` merges new data
     into (maximal_subsolution, model=bspline or gp, subsolution.actor=linear, one epoch, uniform starts).
@@ -154,6 +157,7 @@ class TrainerConfig:
     first_order: FirstOrderSettings = field(default_factory=FirstOrderSettings)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
+    row_residual: RowResidualSettings = field(default_factory=RowResidualSettings)
     keep_memory: bool = False
 
 

@@ -130,6 +130,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("noise_cell", "outside_ramp"):
         check_positive(f"trainer.posterior.{k}", getattr(po, k))
     check_nonneg("trainer.posterior.noise_shrink", po.noise_shrink)
+    rr = t.row_residual
+    if not (isinstance(rr.spacing, (int, float)) and 0.05 <= rr.spacing <= 2.0):
+        raise ConfigError(f"trainer.row_residual.spacing must be in [0.05, 2] metres (got {rr.spacing!r})")
+    check_positive("trainer.row_residual.ridge", rr.ridge)
     for k in ("fit_steps", "fit_batch"):
         check_int_at_least(f"trainer.distill.{k}", getattr(d, k), 1)
     check_positive("trainer.distill.lr", d.lr)

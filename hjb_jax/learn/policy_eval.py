@@ -27,7 +27,6 @@ from typing import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from hjb_jax.element import env as envlib
@@ -95,23 +94,10 @@ def value_gap(model, params: envlib.EnvParams, x: Float[Array, "N n"], n_steps: 
 def fit_field(x: Float[ArrayLike, "N 2"], y: Float[ArrayLike, " N"], radius: float, spacing: float,
               ridge: float = 1e-3) -> BSplineModel:
     """A smooth field of ``y`` over the plane: ridge least squares on a cubic B-spline over the disc
-    of ``radius``, at node ``spacing``; its ``value(x)`` (N, 2) -> (N,) reads the field (one basis
+    of ``radius``, at node ``spacing`` (:func:`hjb_jax.learn.row_residual.fit_on_basis`: sparse
+    design and Gram matrices); its ``value(x)`` (N, 2) -> (N,) reads the field (one basis
     evaluation per point, jittable). ``ridge`` is relative to the Gram matrix's mean diagonal.
-
-    The design matrix is kept sparse (each point touches 16 of the ``n`` weights), so 400,000
-    points on 1,681 weights need a few MB rather than the 5 GB of its dense form; only the
-    ``n x n`` Gram matrix is dense (float64 on the host: a one-off fit, not a hot path).
     """
-    import scipy.sparse as sp
+    from hjb_jax.learn.row_residual import fit_on_basis
 
-    basis = BSplineModel.on_disc(radius, spacing)
-    idx, vals = (np.asarray(a) for a in basis.local_features(jnp.asarray(x, jnp.float32)))
-    y = np.asarray(y, np.float64)
-    if idx.shape[0] != y.shape[0] or not np.all(np.isfinite(y)):
-        raise ValueError(f"fit_field: y must be finite with one value per point (got {y.shape[0]} values "
-                         f"for {idx.shape[0]} points)")
-    rows = np.repeat(np.arange(idx.shape[0]), idx.shape[1])
-    F = sp.csr_matrix((vals.ravel().astype(np.float64), (rows, idx.ravel())), shape=(idx.shape[0], basis.n_basis))
-    G = (F.T @ F).toarray()
-    G[np.diag_indices_from(G)] += ridge * np.trace(G) / G.shape[0]
-    return basis.with_heads(critic_head=jnp.asarray(np.linalg.solve(G, F.T @ y), jnp.float32))
+    return fit_on_basis(BSplineModel.on_disc(radius, spacing, m=1), x, y, ridge)

@@ -52,6 +52,9 @@ class Primitive(eqx.Module):
             by default): the state ``x`` is that robot's relative state, (N, robot.state_dim).
         posterior: the error bars of ``hjb_jax.learn.posterior`` (``value_std``, ``policy_std``),
             or None (a model without linear heads, or a primitive trained without one).
+        row_residual: the fitted negative part of the Eq. (11) row's residual
+            (``hjb_jax.learn.row_residual``; ``row_correction``), or None (trained with
+            ``trainer.row_residual.enabled=false`` or before the field existed).
     """
 
     model: eqx.Module
@@ -64,6 +67,7 @@ class Primitive(eqx.Module):
     kind: str = eqx.field(static=True, default="element")
     robot: Robot = eqx.field(default_factory=SingleIntegrator)
     posterior: Posterior | None = None
+    row_residual: BSplineModel | None = None
 
     def value(self, x):
         """V: (N, n) -> (N,) (``n = robot.state_dim``)."""
@@ -91,6 +95,15 @@ class Primitive(eqx.Module):
     def policy_std(self, x):
         """Per-input std of u*: (N, n) -> (N, m), in the element frame."""
         return self._posterior().policy_std(self.model, x)
+
+    def row_correction(self, x):
+        """``min(r(x), 0)``: (N, n) -> (N,), <= 0; what ``hjb-compose row_residual=true`` adds to the
+        offset ``b`` of this obstacle's Eq. (11) row (``hjb_jax.learn.row_residual``). 0 outside
+        the training disc (no data there)."""
+        if self.row_residual is None:
+            raise ValueError("this primitive has no row residual (trained with trainer.row_residual.enabled=false, "
+                             "or before the field existed): retrain it, or compose with row_residual=false")
+        return jnp.where(self.in_domain(x), jnp.minimum(self.row_residual.value(x), 0.0), 0.0)
 
     def in_domain(self, x):
         """(N, n) -> (N,) bool: the relative position inside the training disc."""
@@ -153,6 +166,8 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
     write_arrays(directory / "model", arrays, digits=3)
     if prim.posterior is not None:
         write_arrays(directory / "posterior", array_leaves(prim.posterior), digits=3)
+    if prim.row_residual is not None:
+        write_arrays(directory / "row_residual", array_leaves(prim.row_residual), digits=3)
     meta = {
         "format_version": FORMAT_VERSION,
         "kind": prim.kind,
@@ -166,6 +181,7 @@ def save_primitive(directory, prim: Primitive, config: dict | None = None,
         "model": model_spec(prim.model),
         "robot": robot_to_dict(prim.robot),
         "posterior": None if prim.posterior is None else posterior_spec(prim.posterior),
+        "row_residual": None if prim.row_residual is None else model_spec(prim.row_residual),
         "n_leaves": len(arrays),
         "config": config or {},
         "metrics": metrics or {},
@@ -218,6 +234,19 @@ def _load_posterior(d: Path, spec: dict[str, Any] | None) -> Posterior | None:
     if not all(bool(np.all(np.isfinite(a))) for a in new):
         raise PrimitiveLoadError(f"{d}: the posterior checkpoint holds NaN or inf entries")
     return fill_leaves(skel, new, str(d / "posterior"))
+
+
+def _load_row_residual(d: Path, spec: dict[str, Any] | None) -> BSplineModel | None:
+    if spec is None:  # trained without one, or written before the field existed
+        return None
+    if spec.get("type") != "bspline":
+        raise PrimitiveLoadError(f"{d}: row_residual must be a bspline field (got type {spec.get('type')!r})")
+    skel = _skeleton(spec)
+    like = array_leaves(skel)
+    new = read_arrays(d / "row_residual", like, digits=3)
+    if not all(bool(np.all(np.isfinite(a))) for a in new):
+        raise PrimitiveLoadError(f"{d}: the row_residual checkpoint holds NaN or inf entries")
+    return fill_leaves(skel, new, str(d / "row_residual"))
 
 
 class PrimitiveLoadError(ValueError):
@@ -287,7 +316,8 @@ def load_primitive(directory, robot: Robot | None = None) -> Primitive:
                          cost=Cost(c["q"], c["R"], c["u_c"]), discount=jnp.float32(meta["discount"]),
                          domain_radius=jnp.float32(meta["domain_radius"]),
                          u_max=jnp.float32(meta["u_max"]), kind=meta.get("kind", "element"), robot=rob,
-                         posterior=_load_posterior(d, meta.get("posterior")))
+                         posterior=_load_posterior(d, meta.get("posterior")),
+                         row_residual=_load_row_residual(d, meta.get("row_residual")))
     except PrimitiveLoadError:
         raise
     except (KeyError, TypeError) as e:

@@ -58,7 +58,8 @@ def _composer(cfg: ComposeConfig, scene, specs):
 
     return make_composer(specs, p=cfg.p, c=cfg.c, V_min=cfg.V_min, u_max=float(scene.u_max),
                          domain_margin=cfg.domain_margin, pullback=cfg.pullback, clearance=cfg.clearance,
-                         deadlock=cfg.deadlock, risk_kappa=float(cfg.risk.kappa), risk_mode=cfg.risk.mode)
+                         deadlock=cfg.deadlock, risk_kappa=float(cfg.risk.kappa), risk_mode=cfg.risk.mode,
+                         row_residual=cfg.row_residual)
 
 
 def _resolve(cfg: ComposeConfig, name: str) -> str:
@@ -234,6 +235,7 @@ def run_compose(cfg: ComposeConfig, resolved: dict | None = None) -> dict:
         metrics.update({"p": float(cfg.p), "c": float(cfg.c), "V_min": float(cfg.V_min),
                         "clearance": None if cfg.clearance is None else float(cfg.clearance),
                         "deadlock": cfg.deadlock, "risk": {"kappa": float(cfg.risk.kappa), "mode": cfg.risk.mode},
+                        "row_residual": cfg.row_residual,
                         "V_min_per_primitive": [float(g.V_min) for g in controller.groups],
                         "domain_margin": float(cfg.domain_margin), "pullback": float(cfg.pullback)})
     else:

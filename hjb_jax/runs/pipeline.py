@@ -312,6 +312,31 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
     return post, held
 
 
+def _row_residual(cfg: C.TrainConfig, built: C.Built, model, held, info: dict):
+    """The stored field of the Eq. (11) row's residual (``trainer.row_residual``,
+    :func:`hjb_jax.learn.row_residual.fit_row_residual`) and the held-out transitions it read
+    (leading shape ``(T, E)``): the posterior's ``held`` when given, else as many as the training
+    budget from the posterior's key (drawn here; ``evaluate_primitive`` then reads them too).
+    ``(None, held)`` when disabled, or for the PPO baselines (their ``V`` is not the HJB value of
+    this cost: no Eq. (11) row to correct). ``info`` receives the field's figures and seconds."""
+    from hjb_jax.config.build import build_residual_basis
+    from hjb_jax.learn.row_residual import fit_row_residual
+
+    t = cfg.trainer
+    if not t.row_residual.enabled:
+        return None, held
+    if built.rule is None:
+        info["row_residual"] = f"not built (trainer.rule={t.rule}: a PPO value is not the HJB value of this cost)"
+        return None, held
+    t0 = time.perf_counter()
+    if held is None:
+        held = exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+    field, stats = fit_row_residual(model, envlib.flatten(held), built.task.cost, built.task.discount,
+                                    build_residual_basis(cfg), t.row_residual.ridge)
+    info.update(stats, row_residual_seconds=time.perf_counter() - t0)
+    return field, held
+
+
 def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, resolved: dict,
             t_start: float, data=None, skip_posterior: str | None = None, extra: dict | None = None,
             memory=None, memory_seeds: list[int] | None = None) -> dict:
@@ -338,6 +363,9 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
             post_info["posterior"] = skip_posterior
     if post is not None:
         prim = eqx.tree_at(lambda p: p.posterior, prim, post, is_leaf=lambda v: v is None)
+    field, held = _row_residual(cfg, built, model, held, post_info)
+    if field is not None:
+        prim = eqx.tree_at(lambda p: p.row_residual, prim, field, is_leaf=lambda v: v is None)
     metrics = evaluate_primitive(prim, built.env, built.reference, built.eval_radius,
                                  jax.random.PRNGKey(cfg.seed + 10_007),
                                  held=None if held is None else envlib.flatten(held))

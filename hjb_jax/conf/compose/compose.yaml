@@ -18,6 +18,7 @@ c: 1.0
 V_min: 0.6        # safe set V >= V_min^(1/p) (learned composer)
 deadlock: none    # none | tangent: turn the goal input along a binding row that holds the agent from the goal
 clearance: null   # metres from the agent's centre (its radius + a margin): each obstacle primitive's level instead of V_min
+row_residual: false  # true: tighten each obstacle row by min(r, 0), its primitive's stored HJB residual (trainer.row_residual)
 risk:             # risk-aware rows from the primitives' posteriors (trainer.posterior)
   kappa: 0.0      # 0: off; > 0: tighten each obstacle's row by kappa standard deviations
   mode: margin    # margin: V_min + kappa sigma_V | chance: the row's own Gaussian, read at the goal's input
