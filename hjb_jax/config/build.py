@@ -162,20 +162,27 @@ def _state_axes(cfg: TrainConfig, robot: Robot, position_spacing: float) -> tupl
     return bounds, spacings
 
 
+def _warp(cfg: TrainConfig, d: int) -> Warp | None:
+    """The warp of ``model.refine`` (None at 1: off): the box around the element (its boundary's
+    extent, grown by ``model.refine_margin``) refined ``model.refine`` times."""
+    m = cfg.model
+    if m.refine <= 1.0:
+        return None
+    # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
+    pts = build_shape(cfg.element).outline()
+    lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
+    if d > 2:  # past the position the warp is the identity (its interval lies far outside)
+        lo = np.r_[lo, np.full(d - 2, 1e4)]
+        hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
+    return Warp(lo, hi, m.refine_width, m.refine)
+
+
 def _bspline(cfg: TrainConfig) -> BSplineModel:
     """The untrained B-spline of ``cfg.model``'s B-spline fields, on the robot's state axes."""
     m = cfg.model
     robot = build_robot(cfg)
     d = int(robot.state_dim)
-    warp = None
-    if m.refine > 1.0:  # refine the box around the element (its boundary's extent, grown by the margin)
-        # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
-        pts = build_shape(cfg.element).outline()
-        lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
-        if d > 2:  # past the position the warp is the identity (its interval lies far outside)
-            lo = np.r_[lo, np.full(d - 2, 1e4)]
-            hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
-        warp = Warp(lo, hi, m.refine_width, m.refine)
+    warp = _warp(cfg, d)
     if d == 2 and m.degree == 3:
         return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
     bounds, spacings = _state_axes(cfg, robot, m.knot_spacing)
@@ -188,13 +195,19 @@ def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     (``trainer.row_residual``, :func:`hjb_jax.learn.row_residual.fit_row_residual`): the disc of
     the training domain at ``trainer.row_residual.spacing`` for a 2-D state; for a robot's
     further axes, the critic's own heading and speed axes (``model.heading_spacing``,
-    ``model.speed_spacing``; a heading is periodic). No warp: the field is smooth."""
+    ``model.speed_spacing``; a heading is periodic). It shares the critic's refinement near the
+    element (``model.refine``, for any model type): the residual's negative dip lies within a few
+    tenths of a metre of the element's corners, and at a uniform 0.3 m the fit flattened it
+    (dense crossing, deadlock=tangent, car seed 0: a 0.6 mm graze in 600 episodes and minimum
+    clearances of 0.4 mm; refined, none and 38 mm or more, 2026-12-24)."""
     rr = cfg.trainer.row_residual
     robot = build_robot(cfg)
-    if int(robot.state_dim) == 2:
-        return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1)
+    d = int(robot.state_dim)
+    warp = _warp(cfg, d)
+    if d == 2:
+        return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1, warp=warp)
     bounds, spacings = _state_axes(cfg, robot, rr.spacing)
-    return BSplineModel.on_axes(bounds, spacings, robot.periodic, m=1)
+    return BSplineModel.on_axes(bounds, spacings, robot.periodic, m=1, warp=warp)
 
 
 def build_model(cfg: TrainConfig, key=None) -> ValueModel:
