@@ -223,6 +223,13 @@ def test_tiny_unicycle_run_learns_the_heading(tmp_path):
     assert m["reference"] == "grid_nd" and m["state_dim"] == 3 and m["qp_converged"] == 1.0
     assert m["value_rel_rmse"] <= 0.3 and m["policy_cosine"] >= 0.55, m
     assert (tmp_path / "value.png").is_file()
+    # the row residual's field on the 3-D state (position nodes no finer than the critic's)
+    from hjb_jax import load_primitive
+
+    prim = load_primitive(tmp_path)
+    assert prim.row_residual.d == 3 and m["row_residual_transitions"] == 25_000
+    x = jnp.asarray([[2.0, 0.5, 0.3], [-3.0, 1.0, 3.1], [0.0, -2.5, -3.1]])
+    assert np.all(np.asarray(prim.row_correction(x)) <= 0.0)
 
 
 def test_tiny_double_integrator_run_heads_for_the_element(tmp_path):
@@ -237,10 +244,12 @@ def test_tiny_double_integrator_run_heads_for_the_element(tmp_path):
     cfg, d = train_config(["robot=double_integrator", "progress=false", "trainer.n_envs=500",
                            "trainer.posterior.enabled=false",
                            "model.knot_spacing=1.0", "model.speed_spacing=1.0", "reference=none", "figures=false"])
-    m = run(cfg, tmp_path, resolved=d)
+    with pytest.warns(UserWarning, match="trainer.row_residual: not built"):
+        m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "none" and m["qp_converged"] == 1.0
     prim = load_primitive(tmp_path)
     assert prim.robot.name == "double_integrator"
+    assert prim.row_residual is None and "GB of Gram blocks" in m["row_residual"]  # 4-D: too large
     rng = np.random.default_rng(0)
     ang = rng.uniform(-PI, PI, 200)
     p = np.c_[4.0 * np.cos(ang), 4.0 * np.sin(ang)]

@@ -193,11 +193,12 @@ def _bspline(cfg: TrainConfig) -> BSplineModel:
 def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     """The untrained cubic B-spline (one head) of the stored row residual
     (``trainer.row_residual``, :func:`hjb_jax.learn.row_residual.fit_row_residual`): the disc of
-    the training domain at ``trainer.row_residual.spacing`` for a 2-D state; for a robot's
-    further axes, the critic's own heading and speed axes (``model.heading_spacing``,
-    ``model.speed_spacing``; a heading is periodic). It shares the critic's refinement near the
-    element (``model.refine``, for any model type): the residual's negative dip lies within a few
-    tenths of a metre of the element's corners, and at a uniform 0.3 m the fit flattened it
+    the training domain at ``trainer.row_residual.spacing`` for a 2-D state; past 2-D, at the
+    coarser of that and ``model.knot_spacing`` in position, and the critic's own heading and
+    speed axes (``model.heading_spacing``, ``model.speed_spacing``; a heading is periodic). It
+    shares the critic's refinement near the element (``model.refine``, for any model type): the
+    residual's negative dip lies within a few tenths of a metre of the element's corners, and at a
+    uniform 0.3 m the fit flattened it
     (dense crossing, deadlock=tangent, car seed 0: a 0.6 mm graze in 600 episodes and minimum
     clearances of 0.4 mm; refined, none and 38 mm or more, 2026-12-24)."""
     rr = cfg.trainer.row_residual
@@ -206,7 +207,8 @@ def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     warp = _warp(cfg, d)
     if d == 2:
         return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1, warp=warp)
-    bounds, spacings = _state_axes(cfg, robot, rr.spacing)
+    # past 2-D never finer than the critic itself (its grid is what the robot's data cover)
+    bounds, spacings = _state_axes(cfg, robot, max(rr.spacing, cfg.model.knot_spacing))
     return BSplineModel.on_axes(bounds, spacings, robot.periodic, m=1, warp=warp)
 
 

@@ -282,10 +282,11 @@ def fit_posterior(model: LinearHeads, tr, held, task, s: PosteriorSettings, doma
 
 
 def residual(model, tr, task):
-    """The Eq. (6) residual ``A_critic - A_actor`` per transition: (N,)."""
-    V = model.value(tr.x)
-    a_critic = tr.cost + jnp.sum(model.grad_value(tr.x) * tr.xdot, -1) - task.discount * V
-    return a_critic - task.cost.quad(tr.u, model.policy(tr.x))
+    """The Eq. (6) residual ``A_critic - A_actor`` per transition: (N,) (the row's error in ``Vdot``,
+    :func:`hjb_jax.learn.row_residual.transition_residual`)."""
+    from hjb_jax.learn.row_residual import transition_residual
+
+    return transition_residual(model, tr, task.cost, task.discount)
 
 
 @eqx.filter_jit

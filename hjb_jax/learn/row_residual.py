@@ -67,6 +67,16 @@ def transition_residual(model, tr: Transition, cost: Cost, discount) -> Float[Ar
     return adv.critic - adv.actor
 
 
+MAX_BLOCK_BYTES = 1 << 30  # the cell blocks of _normal_equations: n 16^d float32
+
+
+def block_bytes(basis: BSplineModel) -> int:
+    """Bytes of the cell blocks that :func:`fit_on_basis` sums for ``basis``: ``n 16^d`` float32
+    (3 MB for the default 2-D field of 3,068 weights; 0.19 GB for the unicycle's 3-D one of 11,875;
+    4.2 GB for the double integrator's 4-D one of 15,876, over :data:`MAX_BLOCK_BYTES`)."""
+    return int(basis.n_basis) * (4 ** basis.d) ** 2 * 4
+
+
 @eqx.filter_jit
 def _normal_equations(basis: BSplineModel, x: Float[Array, "N d"], y: Float[Array, " N"], keep=None):
     """The pieces of ``F^T F`` and ``F^T y`` for the design matrix ``F`` of ``basis`` at ``x``, cell by
@@ -103,6 +113,15 @@ def _solve_normal_equations(blocks, cols, count, rhs, ridge: float) -> np.ndarra
     return spla.spsolve((G + shift * sp.identity(n, format="csc")).tocsc(), np.asarray(rhs, np.float64))
 
 
+def _check_basis(basis: BSplineModel, ridge: float) -> None:
+    if not (np.isfinite(ridge) and ridge > 0):
+        raise ValueError(f"ridge must be > 0 (got {ridge})")
+    if block_bytes(basis) > MAX_BLOCK_BYTES:
+        raise ValueError(f"a field on {basis.n_basis:,} weights in {basis.d} dimensions needs "
+                         f"{block_bytes(basis) / 1e9:.1f} GB of Gram blocks (at most {MAX_BLOCK_BYTES / 1e9:.1f} GB): "
+                         "use a coarser basis")
+
+
 def fit_on_basis(basis: BSplineModel, x: Float[ArrayLike, "N d"], y: Float[ArrayLike, " N"],
                  ridge: float = 1e-3) -> BSplineModel:
     """``basis`` with the critic head that fits ``y`` (N,) at ``x`` (N, d) by ridge least squares.
@@ -111,11 +130,10 @@ def fit_on_basis(basis: BSplineModel, x: Float[ArrayLike, "N d"], y: Float[Array
     weights; :func:`_normal_equations`) and solved sparse on the host: 400,000 points on 1,600
     weights took 0.55 s, where scipy's sparse ``F^T F`` alone took 1.1 s (2026-12-24, one core).
     ``ridge`` is relative to the Gram matrix's mean diagonal; a weight no point touches gets 0.
-    The returned model's ``value(x)`` reads the field. Memory: ``n 16^d`` floats for ``n``
-    weights (40 MB at ``n = 1,600``, d = 2; 0.2 GB for a 3-D state of 12,000 weights).
+    The returned model's ``value(x)`` reads the field. Memory: :func:`block_bytes`; a basis over
+    :data:`MAX_BLOCK_BYTES` is refused.
     """
-    if not (np.isfinite(ridge) and ridge > 0):
-        raise ValueError(f"ridge must be > 0 (got {ridge})")
+    _check_basis(basis, ridge)
     x = jnp.asarray(x, jnp.float32)
     y = np.asarray(y)
     if x.ndim != 2 or x.shape[1] != basis.d:
@@ -153,8 +171,7 @@ def fit_row_residual(model, tr: Transition, cost: Cost, discount, basis: BSpline
         median of ``r``, the fraction of transitions with ``r < -0.05`` and the RMS of its
         negative part, over the finite ``r`` (a non-finite ``r`` is left out of the fit).
     """
-    if not (np.isfinite(ridge) and ridge > 0):
-        raise ValueError(f"ridge must be > 0 (got {ridge})")
+    _check_basis(basis, ridge)
     r, ok, pieces = _residual_pieces(model, tr, cost, discount, basis)
     r, ok = np.asarray(r, np.float64), np.asarray(ok)
     if not np.any(ok):

@@ -320,7 +320,7 @@ def _row_residual(cfg: C.TrainConfig, built: C.Built, model, held, info: dict):
     ``(None, held)`` when disabled, or for the PPO baselines (their ``V`` is not the HJB value of
     this cost: no Eq. (11) row to correct). ``info`` receives the field's figures and seconds."""
     from hjb_jax.config.build import build_residual_basis
-    from hjb_jax.learn.row_residual import fit_row_residual
+    from hjb_jax.learn.row_residual import MAX_BLOCK_BYTES, block_bytes, fit_row_residual
 
     t = cfg.trainer
     if not t.row_residual.enabled:
@@ -328,11 +328,21 @@ def _row_residual(cfg: C.TrainConfig, built: C.Built, model, held, info: dict):
     if built.rule is None:
         info["row_residual"] = f"not built (trainer.rule={t.rule}: a PPO value is not the HJB value of this cost)"
         return None, held
+    basis = build_residual_basis(cfg)
+    if block_bytes(basis) > MAX_BLOCK_BYTES:
+        import warnings
+
+        why = (f"not built (state dimension {basis.d}: {basis.n_basis:,} weights need "
+               f"{block_bytes(basis) / 1e9:.1f} GB of Gram blocks)")
+        warnings.warn(f"trainer.row_residual: {why}; the primitive has no row_residual "
+                      "(hjb-compose row_residual=true will refuse it)", stacklevel=3)
+        info["row_residual"] = why
+        return None, held
     t0 = time.perf_counter()
     if held is None:
         held = exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
     field, stats = fit_row_residual(model, envlib.flatten(held), built.task.cost, built.task.discount,
-                                    build_residual_basis(cfg), t.row_residual.ridge)
+                                    basis, t.row_residual.ridge)
     info.update(stats, row_residual_seconds=time.perf_counter() - t0)
     return field, held
 
