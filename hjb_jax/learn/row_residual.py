@@ -91,16 +91,44 @@ def _normal_equations(basis: BSplineModel, x: Float[Array, "N d"], y: Float[Arra
         B, y = jnp.where(keep[:, None], B, 0.0), jnp.where(keep, y, 0.0)
     n = basis.n_basis
     cell = idx[:, 0]
-    blocks = jax.ops.segment_sum(B[:, :, None] * B[:, None, :], cell, n)
     cols = jnp.zeros((n, idx.shape[1]), idx.dtype).at[cell].set(idx)  # equal rows within a cell
     count = jax.ops.segment_sum(jnp.ones_like(y) if keep is None else keep.astype(y.dtype), cell, n)
     rhs = jnp.zeros(n, y.dtype).at[idx.ravel()].add((B * y[:, None]).ravel())
+    if B.shape[1] < 64:  # 2-D: one scatter of the outer products compiles and runs faster
+        blocks = jax.ops.segment_sum(B[:, :, None] * B[:, None, :], cell, n)
+    else:
+        blocks = _cell_blocks(B, cell, n)
     return blocks, cols, count, rhs
 
 
-def _solve_normal_equations(blocks, cols, count, rhs, ridge: float) -> np.ndarray:
+def _cell_blocks(B: Float[Array, "N K"], cell, n: int, slot: int = 64) -> Float[Array, "n K K"]:
+    """``sum_{i in cell c} B_i B_i^T`` for each of ``n`` cells, by batched matrix products: the points,
+    sorted by cell, fill slots of ``slot`` points each (a cell takes ``ceil(count / slot)`` slots,
+    zero-padded), each slot's ``K x K`` product is one small matmul, and the slots are summed into
+    their cells. For ``K = 64`` (3-D) a scatter of every point's outer product took 4.4 s at
+    200,000 points, the slots 1.9 s (one core); for ``K = 16`` (2-D) the scatter is faster: the
+    whole fit took 2.2 s cold and 0.65 s warm at 400,000 points against 3.2 s and 0.7 s."""
+    N, K = B.shape
+    order = jnp.argsort(cell)
+    cs = cell[order]
+    count = jnp.zeros(n, jnp.int32).at[cell].add(1)
+    first = jnp.cumsum(count) - count
+    rank = jnp.arange(N, dtype=jnp.int32) - first[cs]
+    per_cell = (count + slot - 1) // slot
+    offset = jnp.cumsum(per_cell) - per_cell
+    n_slots = N // slot + n  # sum_c ceil(count_c / slot) <= N / slot + n
+    where = offset[cs] + rank // slot
+    Bs = jnp.zeros((n_slots, slot, K), B.dtype).at[where, rank % slot].set(B[order])
+    slot_cell = jnp.zeros(n_slots, jnp.int32).at[where].set(cs)
+    return jax.ops.segment_sum(jnp.einsum("spk,spl->skl", Bs, Bs), slot_cell, n)
+
+
+def _solve_normal_equations(blocks, cols, count, rhs, ridge: float, rtol: float = 1e-10) -> np.ndarray:
     """``(F^T F + ridge * mean diag * I)^{-1} F^T y`` from :func:`_normal_equations`' pieces: the Gram
-    matrix assembled sparse (float64 on the host) and solved by a sparse LU (scipy's SuperLU)."""
+    matrix assembled sparse (float64 on the host) and solved by conjugate gradients with a Jacobi
+    preconditioner to relative residual ``rtol``. A sparse LU took 17 s on the unicycle's 3-D
+    field (11,875 weights, fill-in) where CG took 1.8 s (668 iterations, 3e-8 of max |w| from the
+    LU's solution); 2-D, 0.025 s (187 iterations). Raises ``RuntimeError`` when CG stops short."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -108,9 +136,16 @@ def _solve_normal_equations(blocks, cols, count, rhs, ridge: float) -> np.ndarra
     blocks, cols = np.asarray(blocks, np.float64)[keep], np.asarray(cols)[keep]
     n, K = rhs.shape[0], cols.shape[1]
     G = sp.coo_matrix((blocks.ravel(), (np.repeat(cols, K, axis=1).ravel(), np.tile(cols, (1, K)).ravel())),
-                      shape=(n, n)).tocsc()  # duplicates (cells sharing columns) are summed
-    shift = ridge * max(float(G.diagonal().mean()), 1e-30)
-    return spla.spsolve((G + shift * sp.identity(n, format="csc")).tocsc(), np.asarray(rhs, np.float64))
+                      shape=(n, n)).tocsr()  # duplicates (cells sharing columns) are summed
+    A = (G + ridge * max(float(G.diagonal().mean()), 1e-30) * sp.identity(n, format="csr")).tocsr()
+    b = np.asarray(rhs, np.float64)
+    maxiter = 20 * n
+    w, info = spla.cg(A, b, rtol=rtol, maxiter=maxiter, M=sp.diags(1.0 / A.diagonal()))
+    if info != 0:
+        raise RuntimeError(f"the field's normal equations ({n:,} weights) did not converge in {maxiter:,} "
+                           f"conjugate-gradient iterations (relative residual "
+                           f"{np.linalg.norm(A @ w - b) / max(np.linalg.norm(b), 1e-300):.1e}, tolerance {rtol:g})")
+    return w
 
 
 def _check_basis(basis: BSplineModel, ridge: float) -> None:
@@ -127,8 +162,9 @@ def fit_on_basis(basis: BSplineModel, x: Float[ArrayLike, "N d"], y: Float[Array
     """``basis`` with the critic head that fits ``y`` (N,) at ``x`` (N, d) by ridge least squares.
 
     The Gram matrix is summed cell by cell in one compiled program (each point touches ``4^d``
-    weights; :func:`_normal_equations`) and solved sparse on the host: 400,000 points on 1,600
-    weights took 0.55 s, where scipy's sparse ``F^T F`` alone took 1.1 s (2026-12-24, one core).
+    weights; :func:`_normal_equations`) and solved sparse on the host (conjugate gradients):
+    400,000 points on 1,600 weights took 0.5 s, where scipy's sparse ``F^T F`` alone took 1.1 s
+    (2026-12-24, one core).
     ``ridge`` is relative to the Gram matrix's mean diagonal; a weight no point touches gets 0.
     The returned model's ``value(x)`` reads the field. Memory: :func:`block_bytes`; a basis over
     :data:`MAX_BLOCK_BYTES` is refused.
