@@ -202,3 +202,36 @@ def test_a_disabled_field_is_not_fitted_and_the_configs_check_it(small_cfg):
         C.validate(small_cfg(**{"trainer.row_residual.ridge": -1.0}))
     with pytest.raises(C.ConfigError, match="row_residual=true reads the learned"):
         validate_compose(ComposeConfig(controller="exact", row_residual=True))
+
+
+def test_a_speed_family_row_gains_its_members_corrections_at_the_elements_speed():
+    """A crowd's person is a speed family: each row's offset gains the members' corrections with the
+    value's hat weights at that element's speed (0.6 between members at 0.4 and 0.9: 0.6 / 0.4)."""
+    from hjb_jax.compose.composer import relative_states
+    from hjb_jax.compose.family import speed_family
+    from hjb_jax.primitive.exact import exact_primitive
+
+    goal = exact_primitive(Circle(1.0), q=Q, discount=0.0, kind="goal")
+    members = []
+    for s, a in ((0.4, ALPHA), (0.9, 1.4)):
+        model = ScaledDistance(a)
+        env = _env((s, 0.0))
+        field, _ = fit_row_residual(model, _transitions(env, 200, 20), env.cost, LAM,
+                                    BSplineModel.on_disc(5.0, 0.3, m=1))
+        members.append(_prim(model, (s, 0.0), field))
+    fam = speed_family(members, "person")
+    specs = [ElementSpec(goal, role="goal", position=(0.0, 9.0)),
+             ElementSpec(fam, position=(0.0, 3.0), velocity=(0.6, 0.0)),
+             ElementSpec(fam, position=(1.5, 2.0), velocity=(0.9, 0.0))]
+    on, off = (make_composer(specs, V_min=0.3, row_residual=f) for f in (True, False))
+    agent, pos = jnp.asarray([0.2, 0.5]), jnp.asarray([[0.0, 3.0], [1.5, 2.0]])
+    (_, i_on), (_, i_off) = compose_step(on, agent, pos), compose_step(off, agent, pos)
+    x = relative_states(on.robot, agent, pos, on.headings, jnp.zeros((2, 2)))
+    c0, c1 = (np.asarray(m.row_correction(x)) for m in members)
+    want = np.array([0.6 * c0[0] + 0.4 * c1[0], c1[1]])
+    assert np.all(np.asarray(i_on.active)) and np.all(want <= 0.0) and want.min() < -0.1
+    np.testing.assert_allclose(np.asarray(i_on.rhs), np.asarray(i_off.rhs) + want, atol=1e-5)
+    with pytest.raises(ValueError, match="speed family member 1: row_residual=true needs"):
+        make_composer([specs[0], ElementSpec(speed_family([members[0], _prim(ScaledDistance(1.4), (0.9, 0.0))]),
+                                                          position=(0.0, 3.0), velocity=(0.6, 0.0))],
+                      row_residual=True)

@@ -275,7 +275,8 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
         risk_mode: ``margin`` (``V_min + kappa sigma_V``) or ``chance`` (the row's own Gaussian).
         row_residual: tighten each obstacle's row by ``min(r(x), 0)``, the learned pair's HJB
             residual fitted on held-out transitions at training (``Primitive.row_correction``;
-            every obstacle primitive needs one: ``trainer.row_residual.enabled``). Where
+            a speed family's, its members' with the value's weights; every obstacle primitive
+            needs one: ``trainer.row_residual.enabled``). Where
             ``r < 0`` Eq. (11) over-predicts ``Vdot`` and ``h`` can fall below 0 with no row
             violated; the corrected row is never looser than Eq. (11). False (default): off.
     """
@@ -330,12 +331,12 @@ def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float |
     if row_residual:
         for j, e in enumerate(obstacles):
             nm = e.name or f"obstacle {j}"
-            if isinstance(e.primitive, SpeedFamily):
-                raise ValueError(f"{nm}: row_residual=true reads each primitive's stored residual; a speed family has "
-                                 "no single one (use row_residual=false with speed families)")
-            if e.primitive.row_residual is None:
-                raise ValueError(f"{nm}: row_residual=true needs primitives with a stored row residual (trained "
-                                 "with trainer.row_residual.enabled=true, the default); this one has none")
+            fam = isinstance(e.primitive, SpeedFamily)
+            for i, member in enumerate(e.primitive.members if fam else (e.primitive,)):
+                if member.row_residual is None:
+                    who = f"{nm}, speed family member {i}" if fam else nm
+                    raise ValueError(f"{who}: row_residual=true needs primitives with a stored row residual (trained "
+                                     "with trainer.row_residual.enabled=true, the default); this one has none")
     by_prim: dict[int, list[int]] = {}
     for j, e in enumerate(obstacles):
         by_prim.setdefault(id(e.primitive), []).append(j)
@@ -599,7 +600,7 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
             a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                                   composer.sign)
         if composer.row_residual:
-            b = b + prim.row_correction(x)
+            b = b + (prim.row_correction(x, grp.speed) if grp.speed is not None else prim.row_correction(x))
         a = from_element_frame(robot, a_loc, grp.heading)
         ok = jnp.isfinite(b)
         for k in range(m):

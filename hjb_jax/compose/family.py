@@ -125,6 +125,17 @@ class SpeedFamily(eqx.Module):
             U = U + w[k][:, None] * Uk
         return V, U
 
+    def row_correction(self, x: Float[Array, "N n"], speed: Float[Array, " N"]) -> Float[Array, " N"]:
+        """(N,) <= 0: the members' stored row corrections (``Primitive.row_correction``, what
+        ``row_residual=true`` adds to a row) with the value's hat weights at ``speed``. It carries
+        each member's learned residual, not the interpolation's own (second order in the speed
+        spacing; ``tests/test_field.py`` measures the interpolated V against Eq. (9))."""
+        w = self.weights(speed)
+        out = jnp.zeros(x.shape[0], jnp.float32)
+        for k, mem in enumerate(self.members):
+            out = out + w[k] * mem.row_correction(x)
+        return out
+
     def prepared(self) -> SpeedFamily:
         """Members in the form fastest to evaluate every step (``ValueModel.prepared``)."""
         return eqx.tree_at(lambda f: f.members, self,
