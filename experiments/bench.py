@@ -208,6 +208,10 @@ def table(m: dict, seconds: dict) -> str:
                  f"{cs['step_us']['margin']:.0f} / {cs['step_us']['chance']:.0f} us | "
                  f"{cs['step_us']['kappa0']:.0f} us | "
                  f"{cs['ratio']['margin']:.2f}x / {cs['ratio']['chance']:.2f}x | <= 1.5x |")
+        if "row_residual" in cs["step_us"]:  # bench_posterior.json written before the field existed lacks it
+            L.append(f"| composer step with `row_residual=true` ({cs['obstacles']} obstacles) vs off | "
+                     f"{cs['step_us']['row_residual']:.0f} us | {cs['step_us']['kappa0']:.0f} us | "
+                     f"{cs['ratio']['row_residual']:.2f}x | |")
     sc = _load("scaling")
     if sc and sc.get("rows"):
         rows = sc["rows"]

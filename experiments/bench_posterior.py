@@ -11,8 +11,9 @@ In one process:
 - the same posterior time over the training run less its own compile (``compile_seconds``): both
   compiled, the cost in a sweep;
 - the jitted composer step with 8 car obstacles of that car primitive, ``risk.kappa = 0`` against
-  ``risk.mode=margin`` and ``chance`` at ``kappa = 2``: medians of interleaved rounds, ratios to
-  ``kappa = 0`` (issue 16's bar: <= 1.5x).
+  ``risk.mode=margin`` and ``chance`` at ``kappa = 2``, and ``row_residual=true`` (the stored field
+  of the row's residual, one more basis evaluation per row): medians of interleaved rounds, ratios
+  to ``kappa = 0`` (issue 16's bar for the risk rows: <= 1.5x).
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ def _step_ratios(car_dir: Path, rounds: int, calls: int) -> dict:
         return Cm.make_composer(specs, **kw)
 
     step = jax.jit(Cm.compose_step)
-    comps = {"kappa0": scene(), "margin": scene(risk_kappa=2.0), "chance": scene(risk_kappa=2.0, risk_mode="chance")}
+    comps = {"kappa0": scene(), "margin": scene(risk_kappa=2.0), "chance": scene(risk_kappa=2.0, risk_mode="chance"),
+             "row_residual": scene(row_residual=True)}
     s, P = jnp.asarray([0.3, -1.5]), jnp.asarray(pos * 0.5)
     for c in comps.values():
         jax.block_until_ready(step(c, s, P))
