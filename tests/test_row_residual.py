@@ -235,3 +235,28 @@ def test_a_speed_family_row_gains_its_members_corrections_at_the_elements_speed(
         make_composer([specs[0], ElementSpec(speed_family([members[0], _prim(ScaledDistance(1.4), (0.9, 0.0))]),
                                                           position=(0.0, 3.0), velocity=(0.6, 0.0))],
                       row_residual=True)
+
+
+@pytest.mark.slow
+def test_dense_crossing_with_default_primitives_has_no_collision_with_row_residual(tmp_path):
+    """End to end, the default budget (``make demo``'s goal and car, seed 0): in the dense crossing
+    of docs/composition.md (3 lanes, 2.5 m gaps, ``V_min = 0.3``, ``deadlock=tangent``, 200
+    episodes, seed set 1) the learned composer collides without the correction (measured 1.5%) and
+    not with it (measured 0, success 0.94 against 0.965 for the exact primitives)."""
+    from hjb_jax.cli.compose import compose_config
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.compose import run_compose
+    from hjb_jax.runs.pipeline import run
+
+    for name in ("goal", "car"):
+        cfg, d = train_config([f"element={name}", "discount=0", "seed=0", "progress=false", "figures=false"])
+        run(cfg, tmp_path / name, resolved=d)
+    dense = ["scenario.lane_y=[3,7,11]", "scenario.lane_direction=[1,-1,1]", "scenario.cars_per_lane=5",
+             "scenario.car_gap=6.5", "scenario.goal=[0,14]", "V_min=0.3", "deadlock=tangent", "figures=false",
+             "gif=false", "episodes=200", "seed=1", f"goal={tmp_path / 'goal'}", f"obstacle={tmp_path / 'car'}"]
+    out = {}
+    for on in (False, True):
+        cfg, d = compose_config(dense + [f"row_residual={str(on).lower()}", f"out_dir={tmp_path / str(on)}"])
+        out[on] = run_compose(cfg, resolved=d)
+    assert out[False]["collision_rate"] > 0.0, out[False]
+    assert out[True]["collision_rate"] == 0.0 and out[True]["success_rate"] >= 0.9, out[True]
