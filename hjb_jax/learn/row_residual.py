@@ -48,9 +48,11 @@ class RowResidualSettings:
     Attributes:
         enabled: fit it after training, on as many held-out transitions as the training budget
             (those of the posterior when it is built), and store it in the primitive.
-        spacing: node spacing in metres of its cubic B-spline over the relative position (the
-            other axes of a robot's state keep the model's ``heading_spacing`` and
-            ``speed_spacing``). 0.3 was measured in the dense crossing (2026-12-24).
+        spacing: node spacing in metres of its cubic B-spline over the relative position,
+            refined near the element as the critic is (``model.refine``); past 2-D never finer
+            than ``model.knot_spacing``, and the other axes of a robot's state keep the model's
+            ``heading_spacing`` and ``speed_spacing`` (``hjb_jax.config.build.build_residual_basis``).
+            0.3 was measured in the dense crossing (2026-12-24).
         ridge: relative ridge of :func:`fit_on_basis`.
     """
 
