@@ -179,8 +179,12 @@ def fit_on_basis(basis: BSplineModel, x: Float[ArrayLike, "N d"], y: Float[Array
     if y.shape != (x.shape[0],) or not np.all(np.isfinite(y)):
         raise ValueError(f"y must be finite with one value per point (got {y.shape[0] if y.ndim else 0} values "
                          f"for {x.shape[0]} points)")
-    w = _solve_normal_equations(*_normal_equations(basis, x, jnp.asarray(y, jnp.float32)), ridge)
-    return basis.with_heads(critic_head=jnp.asarray(w, jnp.float32))
+    return _field(basis, _normal_equations(basis, x, jnp.asarray(y, jnp.float32)), ridge)
+
+
+def _field(basis: BSplineModel, pieces, ridge: float) -> BSplineModel:
+    """``basis`` with the critic head that solves the normal equations of ``pieces``."""
+    return basis.with_heads(critic_head=jnp.asarray(_solve_normal_equations(*pieces, ridge), jnp.float32))
 
 
 @eqx.filter_jit
@@ -215,8 +219,7 @@ def fit_row_residual(model, tr: Transition, cost: Cost, discount, basis: BSpline
     if not np.any(ok):
         raise ValueError("fit_row_residual: the residual is not finite on any transition (NaN or inf model "
                          "outputs)")
-    w = _solve_normal_equations(*pieces, ridge)
-    field = basis.with_heads(critic_head=jnp.asarray(w, jnp.float32))
+    field = _field(basis, pieces, ridge)
     neg = np.minimum(r[ok], 0.0)
     stats = {"row_residual_median": float(np.median(r[ok])), "row_residual_below_0.05": float(np.mean(r[ok] < -0.05)),
              "row_residual_neg_rms": float(np.sqrt(np.mean(neg**2))), "row_residual_transitions": int(ok.sum())}

@@ -273,6 +273,13 @@ def make_primitive(built: C.Built, model) -> Primitive:
                      u_max=jnp.float32(built.u_max), kind=built.role, robot=built.env.robot)
 
 
+def _held_out(cfg: C.TrainConfig, built: C.Built):
+    """As many held-out exploration transitions as the training budget, from a key no epoch uses
+    (leading shape ``(T, E)``): what the posterior and the row residual read."""
+    t = cfg.trainer
+    return exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+
+
 def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None):
     """The error bars of a maximal-subsolution fit (``hjb_jax.learn.posterior``) and the held-out
     transitions it read (leading shape ``(T, E)``), or ``(None, None)``.
@@ -302,7 +309,7 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
         tr = last_epoch_batch(cfg, built)
     else:
         tr = envlib.flatten(data)
-    held = exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+    held = _held_out(cfg, built)
     if t.subsolution.midpoint:
         tr = midpoints(tr)
     post = fit_posterior(model, tr, held, built.task, ps, built.env.domain_radius)
@@ -340,7 +347,7 @@ def _row_residual(cfg: C.TrainConfig, built: C.Built, model, held, info: dict):
         return None, held
     t0 = time.perf_counter()
     if held is None:
-        held = exploration(built.env, jax.random.PRNGKey(cfg.seed + 20_011), t.n_envs, t.n_steps)
+        held = _held_out(cfg, built)
     field, stats = fit_row_residual(model, envlib.flatten(held), built.task.cost, built.task.discount,
                                     basis, t.row_residual.ridge)
     info.update(stats, row_residual_seconds=time.perf_counter() - t0)
