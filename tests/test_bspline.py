@@ -177,21 +177,24 @@ def test_sparse_subsolution_fit_equals_the_dense_solve():
 
 
 def test_small_bspline_run_meets_its_bar_and_round_trips(tmp_path):
-    """model=bspline end to end, CI-sized (knot spacing 0.5 unrefined, the GP's trainer: 40,000 transitions):
-    measured V rel. RMSE 0.041, cosine 0.990 on the static rectangle (seed 0); bar 0.06 / 0.98. The primitive
-    saved by the run, loaded again, reproduces the run's own errors against the reference."""
+    """model=bspline end to end, CI-sized (the GP's trainer: 40,000 transitions, so the budget rule picks
+    knot spacing 0.614, 837 weights): measured with this config V rel. RMSE 0.025-0.026, cosine 0.994-0.995
+    on the static rectangle over seeds 0-2 (2026-12-24); bar 0.05 / 0.985. The primitive saved by the run, loaded again,
+    reproduces the run's own errors against the reference."""
     from hjb_jax import load_primitive
     from hjb_jax.cli.train import train_config
+    from hjb_jax.config.build import knot_spacing
     from hjb_jax.runs.pipeline import run
 
-    cfg, d = train_config(["model=bspline", "trainer=default", "model.knot_spacing=0.5", "model.refine=1",
-                           "progress=false", "trainer.posterior.enabled=false", "figures=false"])
+    cfg, d = train_config(["model=bspline", "trainer=default", "progress=false", "trainer.posterior.enabled=false",
+                           "figures=false"])
     m = run(cfg, tmp_path, resolved=d)
     assert m["reference"] == "exact_static" and m["qp_converged"] == 1.0
-    assert m["value_rel_rmse"] <= 0.06, m
-    assert m["policy_cosine"] >= 0.98, m
+    assert m["value_rel_rmse"] <= 0.05, m
+    assert m["policy_cosine"] >= 0.985, m
     prim = load_primitive(tmp_path)
-    assert isinstance(prim.model, BSplineModel) and prim.model.shape == (25, 25)
+    assert knot_spacing(cfg) == 0.614 and m["knot_spacing"] == pytest.approx(0.614, rel=1e-6)  # stored in float32
+    assert isinstance(prim.model, BSplineModel) and prim.model.n_basis == m["critic_weights"] == 837
     from hjb_jax.reference.choice import choose_reference
     from hjb_jax.reference.exact import metrics
 

@@ -112,7 +112,7 @@ def test_refusals_name_the_problem(runs, tmp_path):
         run(_cfg(f"resume_from={tmp_path / 'empty'}", "seed=1"), tmp_path / "o3")
     with pytest.raises(C.ConfigError, match="differs from the stored run in shape"):
         run(_cfg(f"resume_from={a}", "seed=1", "element.width=3.0"), tmp_path / "o4")
-    with pytest.raises(C.ConfigError, match="differs from the stored run in model"):
+    with pytest.raises(C.ConfigError, match="differs from the stored run in model.*set model.knot_spacing to pin it"):
         run(_cfg(f"resume_from={a}", "seed=1", "model.knot_spacing=0.6"), tmp_path / "o5")
     with pytest.raises(C.ConfigError, match="differs from the stored run in subsolution.ridge"):
         run(_cfg(f"resume_from={a}", "seed=1", "trainer.subsolution.ridge=0.01"), tmp_path / "o6")

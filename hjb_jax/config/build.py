@@ -24,7 +24,7 @@ from hjb_jax.element.env import EnvParams
 from hjb_jax.element.robots import RelativeDynamics, Robot, SingleIntegrator, robot_from_name
 from hjb_jax.learn.rules import Task, UpdateRule, first_order, maximal_subsolution, subsolution_distill
 from hjb_jax.models.base import ValueModel
-from hjb_jax.models.bspline import BSplineModel, Warp
+from hjb_jax.models.bspline import BSplineModel, Warp, grid_for, grid_on_axes
 from hjb_jax.models.gp import GPModel, disc_base_points
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.reference.choice import Reference, choose_reference
@@ -177,15 +177,74 @@ def _warp(cfg: TrainConfig, d: int) -> Warp | None:
     return Warp(lo, hi, m.refine_width, m.refine)
 
 
+def fit_transitions(cfg: TrainConfig) -> int:
+    """The transitions a fit reads: for ``trainer.rule`` maximal_subsolution or distill one epoch's
+    batch (``trainer.n_envs x trainer.n_steps``: each epoch's fit reads only its own batch); for a
+    first-order rule every epoch's batch."""
+    t = cfg.trainer
+    one_shot = t.rule in ("maximal_subsolution", "distill")
+    return int(t.n_envs) * int(t.n_steps) * (1 if one_shot else int(t.epochs))
+
+
+# The budget rule of knot_spacing: its finest spacing (the default grid), its step and its cap (a
+# fraction of the domain radius).
+FINEST_KNOT_SPACING, _SPACING_STEP, _SPACING_CAP = 0.2, 1.05, 0.5
+
+
+def _grid_size(cfg: TrainConfig, robot: Robot, warp: Warp | None, spacing: float) -> int:
+    """Critic weights of the B-spline that :func:`_bspline` builds at position spacing ``spacing``,
+    from the grid's node counts alone (building the model costs ~70 ms per new shape; this ~0.04 ms).
+    Mirrors ``_bspline``'s two layouts; ``tests/test_knot_budget.py`` checks both against built models."""
+    m = cfg.model
+    d = int(robot.state_dim)
+    if d == 2 and m.degree == 3:
+        return int(np.prod(grid_for(cfg.env.domain_radius, spacing, 2, warp)[1]))
+    bounds, spacings = _state_axes(cfg, robot, spacing)
+    return int(np.prod(grid_on_axes(bounds, spacings, robot.periodic, warp, m.degree)[2]))
+
+
+def knot_spacing(cfg: TrainConfig) -> float:
+    """The B-spline critic's position knot spacing (m) for this run.
+
+    ``model.knot_spacing`` when it is set. When it is null (the default) the spacing follows the
+    budget: the finest of ``0.2 x 1.05^k`` (rounded to 1e-3, capped at half the domain radius) whose
+    grid has at least ``model.transitions_per_weight`` transitions per critic weight, counted over
+    what one fit reads (:func:`fit_transitions`). With fewer the maximal subsolution lifts V between
+    the data: on the static rectangle at 20,000 transitions (seeds 0-2) spacing 0.2 gave V rel. RMSE
+    0.23-0.32 and spacing 0.8 gave 0.037-0.047, in a third of the time (2026-12-24,
+    docs/learner.md). At the default 400,000 transitions every shipped element keeps 0.2 (52-69 per
+    weight). The heading and speed axes keep their own spacings."""
+    m = cfg.model
+    if m.knot_spacing is not None:
+        return float(m.knot_spacing)
+    k = float(m.transitions_per_weight)
+    robot = build_robot(cfg)
+    warp = _warp(cfg, int(robot.state_dim))
+    n, cap = fit_transitions(cfg), _SPACING_CAP * float(cfg.env.domain_radius)
+    s, step = FINEST_KNOT_SPACING, 0
+    while (short := n < k * _grid_size(cfg, robot, warp, s)) and s < cap:
+        step += 1
+        s = min(round(FINEST_KNOT_SPACING * _SPACING_STEP ** step, 3), cap)
+    if short:
+        import warnings
+
+        warnings.warn(f"{n:,} transitions: even at knot spacing {s:g} (half the domain radius) the B-spline "
+                      f"has fewer than model.transitions_per_weight={k:g} per weight; V will be lifted "
+                      "between the data (more transitions, or a smaller env.domain_radius)", stacklevel=2)
+    return s
+
+
 def _bspline(cfg: TrainConfig) -> BSplineModel:
-    """The untrained B-spline of ``cfg.model``'s B-spline fields, on the robot's state axes."""
+    """The untrained B-spline of ``cfg.model``'s B-spline fields, on the robot's state axes, at the
+    position spacing of :func:`knot_spacing`."""
     m = cfg.model
     robot = build_robot(cfg)
     d = int(robot.state_dim)
     warp = _warp(cfg, d)
+    h = knot_spacing(cfg)
     if d == 2 and m.degree == 3:
-        return BSplineModel.on_disc(cfg.env.domain_radius, m.knot_spacing, smoothness=m.smoothness, warp=warp)
-    bounds, spacings = _state_axes(cfg, robot, m.knot_spacing)
+        return BSplineModel.on_disc(cfg.env.domain_radius, h, smoothness=m.smoothness, warp=warp)
+    bounds, spacings = _state_axes(cfg, robot, h)
     return BSplineModel.on_axes(bounds, spacings, robot.periodic, smoothness=m.smoothness, warp=warp,
                                 degree=m.degree)
 
@@ -194,7 +253,7 @@ def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     """The untrained cubic B-spline (one head) of the stored row residual
     (``trainer.row_residual``, :func:`hjb_jax.learn.row_residual.fit_row_residual`): the disc of
     the training domain at ``trainer.row_residual.spacing`` for a 2-D state; past 2-D, at the
-    coarser of that and ``model.knot_spacing`` in position, and the critic's own heading and
+    coarser of that and the critic's :func:`knot_spacing` in position, and the critic's own heading and
     speed axes (``model.heading_spacing``, ``model.speed_spacing``; a heading is periodic). It
     shares the critic's refinement near the element (``model.refine``, for any model type): the
     residual's negative dip lies within a few tenths of a metre of the element's corners, and at a
@@ -208,7 +267,7 @@ def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     if d == 2:
         return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1, warp=warp)
     # past 2-D never finer than the critic itself (its grid is what the robot's data cover)
-    bounds, spacings = _state_axes(cfg, robot, max(rr.spacing, cfg.model.knot_spacing))
+    bounds, spacings = _state_axes(cfg, robot, max(rr.spacing, knot_spacing(cfg)))
     return BSplineModel.on_axes(bounds, spacings, robot.periodic, m=1, warp=warp)
 
 

@@ -82,7 +82,11 @@ class EnvConfig:
 class ModelConfig:
     type: str = "gp"  # gp | bspline | mlp (ppo: the PPO baselines' export)
     spacing: float = 0.5  # GP base-point grid spacing
-    knot_spacing: float = 0.2  # bspline: node spacing of the cubic B-spline grid over the training disc
+    # bspline: node spacing (m) of the B-spline grid in position. null (the default): from the budget,
+    # the finest of 0.2 x 1.05^k with at least transitions_per_weight transitions per critic weight
+    # (config.build.knot_spacing); a number: that spacing, whatever the budget.
+    knot_spacing: Optional[float] = None
+    transitions_per_weight: float = 45.0  # bspline, knot_spacing=null: keeps 0.2 at 400,000 (52-69 per weight)
     smoothness: float = 0.05  # bspline: weight of the mean squared second derivative of V in the critic QP
     refine: float = 2.0  # bspline: the grid is this many times finer near the element (coordinate warp; 1: off)
     refine_margin: float = 0.8  # bspline: the refined box is the element's bounding box grown by this (m)

@@ -75,7 +75,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     m = cfg.model
     if m.type not in ("gp", "bspline", "mlp", "ppo"):
         raise ConfigError(f"model.type must be gp, bspline, mlp or ppo (got {m.type!r})")
-    check_positive("model.knot_spacing", m.knot_spacing)
+    if m.knot_spacing is not None:
+        check_positive("model.knot_spacing", m.knot_spacing)
+    check_positive("model.transitions_per_weight", m.transitions_per_weight)
     if m.degree not in (2, 3):
         raise ConfigError(f"model.degree must be 2 or 3 (got {m.degree!r})")
     check_positive("model.heading_spacing", m.heading_spacing)

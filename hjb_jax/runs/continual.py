@@ -138,7 +138,10 @@ def merge_run(cfg: C.TrainConfig, built: C.Built, out: Path):
         k, a, b = found[0]
         raise C.ConfigError(f"resume_from={src}: this config differs from the stored run in {k} ({b!r} against "
                             f"{a!r}); a merge needs the same element, task, model basis and "
-                            f"trainer.subsolution (except {', '.join(SOLVER_KEYS)})")
+                            f"trainer.subsolution (except {', '.join(SOLVER_KEYS)})"
+                            + ("; with model.knot_spacing=null the B-spline's spacing follows the budget "
+                               "(trainer.n_envs x trainer.n_steps): set model.knot_spacing to pin it"
+                               if str(k).startswith("model") else ""))
     if cfg.seed in meta["seeds"]:
         warnings.warn(f"resume_from={src}: seed={cfg.seed} is a seed the memory already holds "
                       f"({meta['seeds']}): the same transitions are added twice", stacklevel=3)

@@ -7,6 +7,6 @@ defaults:
   - override /trainer: bspline
 
 model:
-  type: bspline   # model.knot_spacing (0.2), model.smoothness (0.05), model.refine (2: twice as fine near the element; 1: off): ModelConfig's defaults
+  type: bspline   # model.knot_spacing (null: from the budget, model.transitions_per_weight=45 per weight; 0.2 at 400,000), model.smoothness (0.05), model.refine (2: twice as fine near the element; 1: off): ModelConfig's defaults
 env:
   explore: u_star   # exploration inputs in the disc that holds every u* (hjb_jax.config.build.explore_disc)
