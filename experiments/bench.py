@@ -136,7 +136,7 @@ def cos_ratio(r: dict, base: dict | None) -> str:
     if not (base and base["cos_reached"]):
         return "n/a"
     x = r["cos_seconds"] / base["cos_seconds"]
-    return f"{'' if r['cos_reached'] else '>'}{x:.1f}x (cos 0.95)"
+    return f"{'' if r['cos_reached'] else '>'}{x:.2g}x (cos 0.95)"
 
 
 def table(m: dict, seconds: dict) -> str:

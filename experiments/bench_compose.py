@@ -77,10 +77,12 @@ def _time_all(fns: dict, n: int, rounds: int = 10, warmup: int = 20) -> dict[str
 def _untrained(kind: str, width: float, height: float, velocity, model: str = "gp"):
     """A primitive of the default ``model=<model>`` size for this element, with random heads."""
     from hjb_jax import config as C
+    from hjb_jax.cli.train import train_config
     from hjb_jax.primitive.core import Primitive
 
-    cfg = C.TrainConfig()
-    cfg.model.type = model
+    # hjb-train's own config for the model, budget included: the B-spline's grid follows the budget
+    # (model.knot_spacing=null), and at its default 400,000 transitions it is the 0.2 refined grid
+    cfg, _ = train_config([f"model={model}"])
     cfg.element.width, cfg.element.height, cfg.element.velocity = width, height, list(velocity)
     m = C.build_model(cfg)
     kv, ku = jax.random.split(jax.random.PRNGKey(0))

@@ -237,7 +237,7 @@ def table(results: list[dict], cap: float) -> str:
         tc = (f"{r['cos_seconds']:.1f} ({r['cos_reached']}/{n} reached)" if r["cos_reached"]
               else f"not reached in {r['cos_seconds']:.0f}")
         tb = f"{r['seconds']:.1f} ({r['reached']}/{n} reached)" if r["reached"] else "not reached"
-        ratio = (f"{r['cos_seconds'] / gp['cos_seconds']:.1f}x" if gp and gp["cos_reached"] and r is not gp
+        ratio = (f"{r['cos_seconds'] / gp['cos_seconds']:.2g}x" if gp and gp["cos_reached"] and r is not gp
                  and r["cos_reached"] else "-")
         lines.append(f"| {r['learner']} | {n} | {tc} | {r['cos_env_steps']:,} | {tb} | {r['rmse']:.3f} | "
                      f"{r['cos']:.3f} | {r['compile_seconds']:.1f} | {ratio} |")
