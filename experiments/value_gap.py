@@ -54,7 +54,7 @@ def gap_field(prim, env, params, steps: int, n: int, spacing: float, seed: int =
     return field, c
 
 
-def measure(directory: str, dt: float, field_n: int = 0, field_spacing: float = 0.3) -> dict:
+def measure(directory: str, dt: float, field_n: int = 0, field_spacing: float = 0.3, beta: float = 1.5) -> dict:
     import jax
     from scipy.stats import spearmanr
 
@@ -100,6 +100,23 @@ def measure(directory: str, dt: float, field_n: int = 0, field_spacing: float = 
         s = c * field(grid)
         out.update({"field_spearman": float(spearmanr(s, err).correlation), "field_scale": c,
                     "field_coverage_1": float(np.mean(err <= s)), "field_coverage_2": float(np.mean(err <= 2 * s))})
+        # the coverage of b * s at k = 1 and 2 is this curve at b and 2 b: which one scale would do
+        out["field_coverage_curve"] = {f"{k:g}": float(np.mean(err <= k * s)) for k in (1.25, 1.5, 2.5, 3, 4)}
+        if prim.posterior is not None:  # beta x the field beside the posterior's Laplace term (no branch gap)
+            from hjb_jax.learn.posterior import _quad
+
+            post = prim.posterior
+            xin, _ = post._inside(grid)
+            lap = np.maximum(np.asarray(_quad(post.critic, prim.model.critic_rows(xin))), 0.0)
+            sl = np.sqrt((beta * s) ** 2 + lap)
+            out.update({"beta": beta, "laplace_median": float(np.median(np.sqrt(lap))),
+                        "field_median": float(np.median(beta * s)),
+                        "beta_laplace_spearman": float(spearmanr(sl, err).correlation),
+                        **{f"beta_laplace_coverage_{k}": float(np.mean(err <= k * sl)) for k in (1, 2, 3)}})
+        if prim.posterior is not None:  # the field beside the posterior's own std, in quadrature
+            sb = np.sqrt(np.asarray(prim.value_std(grid)) ** 2 + s ** 2)
+            out.update({"field_sigma_spearman": float(spearmanr(sb, err).correlation),
+                        **{f"field_sigma_coverage_{k}": float(np.mean(err <= k * sb)) for k in (1, 2, 3)}})
     return out
 
 
@@ -120,7 +137,8 @@ def main(argv=None) -> int:
     keys = ["value_rel_rmse", "policy_value_rel_rmse", "suboptimality_median", "suboptimality_max",
             "gap_spearman", "sigma_spearman", "coverage_1_gap", "coverage_2_gap",
             "coverage_1_sigma", "coverage_2_sigma", "coverage_1_both", "coverage_2_both", "not_reached",
-            "field_spearman", "field_scale", "field_coverage_1", "field_coverage_2"]
+            "field_spearman", "field_scale", "field_coverage_1", "field_coverage_2", "field_sigma_spearman",
+            "field_sigma_coverage_1", "field_sigma_coverage_2", "field_sigma_coverage_3"]
     print("| primitive | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 1) + "|")
     for r in rows:

@@ -100,3 +100,38 @@ def test_fit_field_recovers_a_smooth_field_and_equals_the_dense_solve():
         fit_field(x, f(x)[:-1], 5.0, 0.5)
     with pytest.raises(ValueError, match="finite"):
         fit_field(x, np.full(len(x), np.nan), 5.0, 0.5)
+
+
+def test_error_field_recovers_a_known_lift_and_refuses_a_policy_that_never_arrives():
+    """``error_field`` (what ``trainer.posterior.error_field`` stores): with the exact u* and V lifted by
+    a known bump, the fitted field of ``|V - V^pi|`` is the bump (its peak 0.3 at (3, 1), 0 far from
+    it; measured 0.300 and 0.233 at (3, 1) and (2.6, 1.3) against 0.300 and 0.234, c = 1.04, with
+    2,000 starts on a 0.5 m basis); with a policy that never reaches
+    the element, no field is built and the reason is given."""
+    from hjb_jax.learn.policy_eval import error_field
+
+    prim = exact_primitive(SHAPE, (0.0, 0.0), q=0.5, discount=0.1)
+    env = EnvParams(SHAPE, cost=Cost(0.5), domain_radius=5.5)
+
+    class Lifted:
+        def value(self, s):
+            return prim.model.value(s) + 0.3 * jnp.exp(-jnp.sum((s - jnp.array([3.0, 1.0])) ** 2, -1))
+
+        def policy(self, s):
+            return prim.model.policy(s)
+
+    field, c, stats = error_field(Lifted(), env, 0.1, jax.random.PRNGKey(0), 2000, 0.02, 16.0, 0.5)
+    assert stats["reached"] == stats["starts"] == 2000 and 0.5 < c < 2.0
+    e = np.asarray(field.value(jnp.asarray([[3.0, 1.0], [2.6, 1.3], [-3.0, -1.5], [0.0, -4.0]])))
+    assert 0.27 < e[0] < 0.33 and 0.21 < e[1] < 0.26, e
+    assert np.all(np.abs(e[2:]) < 0.01), e
+
+    class Away:  # walks away from the element: leaves the disc, never reaches it
+        def value(self, s):
+            return prim.model.value(s)
+
+        def policy(self, s):
+            return s / jnp.linalg.norm(s, axis=-1, keepdims=True)
+
+    field, c, stats = error_field(Away(), env, 0.1, jax.random.PRNGKey(0), 200, 0.05, 4.0, 0.5)
+    assert field is None and np.isnan(c) and stats["reached"] == 0 and "0 of 200" in stats["why"]

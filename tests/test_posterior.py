@@ -127,7 +127,7 @@ def trained(tmp_path_factory):
 def test_a_trained_primitive_has_finite_positive_error_bars_wide_outside(trained):
     out, m = trained
     prim = load_primitive(out)
-    assert prim.posterior is not None and m["posterior"] == "laplace+gap"
+    assert prim.posterior is not None and m["posterior"] == "laplace+gap_field"
     for k in ("value_coverage_1", "value_coverage_2", "value_coverage_3", "value_std_spearman", "posterior_seconds"):
         assert np.isfinite(m[k]), k
     assert m["value_coverage_1"] <= m["value_coverage_2"] <= m["value_coverage_3"]
@@ -145,6 +145,39 @@ def test_a_trained_primitive_has_finite_positive_error_bars_wide_outside(trained
     # the saved posterior is the one in memory
     again = load_primitive(out)
     np.testing.assert_array_equal(np.asarray(again.value_std(pts)), sv)
+
+
+def test_the_error_field_is_the_model_error_term_and_old_posteriors_keep_the_branch_gap(trained, tmp_path):
+    """With ``trainer.posterior.error_field`` (the default) ``sigma_V^2`` inside the disc is the Laplace
+    term plus ``(scale max(e, 0))^2`` for the stored gap field ``e``; a posterior written before the
+    field existed (no ``error_field`` in its spec) loads and keeps the branch gap."""
+    import equinox as eqx
+
+    from hjb_jax.learn.posterior import _quad
+
+    out, m = trained
+    prim = load_primitive(out)
+    post = prim.posterior
+    assert post.error_field is not None and m["error_field_reached"] >= 0.95 * m["error_field_starts"]
+    assert m["error_field_scale"] == pytest.approx(float(post.error_scale)) and float(post.error_scale) > 0
+    rng = np.random.default_rng(1)
+    pts = jnp.asarray(rng.uniform(-3.5, 3.5, (300, 2)), jnp.float32)
+    rows = prim.model.critic_rows(pts)
+    lap = np.maximum(np.asarray(_quad(post.critic, rows)), 0.0)
+    e = np.maximum(np.asarray(post.error_field.value(pts)), 0.0)
+    assert np.mean(e > 0) > 0.5  # a field, not a constant 0
+    np.testing.assert_allclose(np.asarray(post.value_var(prim.model, pts)), lap + (float(post.error_scale) * e) ** 2,
+                               rtol=1e-5, atol=1e-10)
+    old = eqx.tree_at(lambda p: (p.error_field, p.error_scale), post, (None, None))
+    save_primitive(tmp_path, eqx.tree_at(lambda p: p.posterior, prim, old))
+    meta = json.loads((tmp_path / "primitive.json").read_text())
+    assert meta["posterior"]["error_field"] is None
+    del meta["posterior"]["error_field"]  # as written before the field existed
+    (tmp_path / "primitive.json").write_text(json.dumps(meta))
+    back = load_primitive(tmp_path).posterior
+    assert back.error_field is None and back.error_scale is None
+    gap = np.asarray(rows.matvec(post.gap)) ** 2
+    np.testing.assert_allclose(np.asarray(back.value_var(prim.model, pts)), lap + gap, rtol=1e-5, atol=1e-10)
 
 
 def test_a_primitive_without_posterior_loads_and_says_so(trained, tmp_path):

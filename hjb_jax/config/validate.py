@@ -132,6 +132,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("noise_cell", "outside_ramp"):
         check_positive(f"trainer.posterior.{k}", getattr(po, k))
     check_nonneg("trainer.posterior.noise_shrink", po.noise_shrink)
+    check_int_at_least("trainer.posterior.error_starts", po.error_starts, 100)
+    for k in ("error_horizon", "error_scale"):
+        check_positive(f"trainer.posterior.{k}", getattr(po, k))
+    if not (isinstance(po.error_dt, (int, float)) and 0 < po.error_dt <= 0.1):
+        raise ConfigError(f"trainer.posterior.error_dt must be in (0, 0.1] seconds (got {po.error_dt!r})")
+    if not (isinstance(po.error_spacing, (int, float)) and 0.1 <= po.error_spacing <= 2.0):
+        raise ConfigError(f"trainer.posterior.error_spacing must be in [0.1, 2] metres (got {po.error_spacing!r})")
     rr = t.row_residual
     if not (isinstance(rr.spacing, (int, float)) and 0.05 <= rr.spacing <= 2.0):
         raise ConfigError(f"trainer.row_residual.spacing must be in [0.05, 2] metres (got {rr.spacing!r})")

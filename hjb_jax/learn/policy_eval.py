@@ -27,6 +27,7 @@ from typing import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from hjb_jax.element import env as envlib
@@ -101,3 +102,35 @@ def fit_field(x: Float[ArrayLike, "N 2"], y: Float[ArrayLike, " N"], radius: flo
     from hjb_jax.learn.row_residual import fit_on_basis
 
     return fit_on_basis(BSplineModel.on_disc(radius, spacing, m=1), x, y, ridge)
+
+
+def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts: int, dt: float,
+                horizon: float, spacing: float) -> tuple[BSplineModel | None, float, dict]:
+    """A stored field of the gap's magnitude, for ``sigma_V`` (``trainer.posterior.error_field``).
+
+    ``n_starts`` fresh starts of the exploration's start law (``params``: uniform in the disc, a
+    share within ``near_band`` of the element), the model's own policy simulated from each at step
+    ``dt`` for at most ``horizon`` seconds (:func:`value_gap`), ``|V - V^pi|`` at those that reach
+    the element fitted on a cubic B-spline of ``spacing`` over the disc (:func:`fit_field`), and its
+    scale ``c``: the 68% quantile of ``|gap| / field`` over the same starts (no exact solution).
+
+    Returns ``(field, c, stats)``: ``field.value(x)`` (N, 2) -> (N,) (may dip below 0 between data:
+    clip it), or None with ``stats["why"]`` when fewer than 100 starts reach the element;
+    ``stats``: ``starts``, ``reached``, ``gap_rms``.
+    """
+    ep = evaluation_params(params, dt=dt)
+    starts = jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n_starts))
+    steps = max(1, int(round(horizon / dt)))
+    gap, _, ok = eqx.filter_jit(lambda m, p, x: value_gap(m, p, x, steps, discount))(model, ep, starts)
+    ok = np.asarray(ok)
+    X, y = np.asarray(starts)[ok][:, :2], np.abs(np.asarray(gap, np.float64))[ok]
+    stats = {"starts": int(n_starts), "reached": int(ok.sum()),
+             "gap_rms": float(np.sqrt(np.mean(y**2))) if len(y) else float("nan")}
+    if len(y) < 100:
+        stats["why"] = (f"only {len(y)} of {n_starts} rollouts of the learned policy reached the element within "
+                        f"{horizon:g} s")
+        return None, float("nan"), stats
+    fitted = fit_field(X, y, float(params.domain_radius) + 0.1, spacing)
+    fx = np.maximum(np.asarray(fitted.value(jnp.asarray(X, jnp.float32)), np.float64), 0.0)
+    c = float(np.quantile(y / np.maximum(fx, 1e-12), 0.68))
+    return fitted, c, stats

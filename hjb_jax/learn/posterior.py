@@ -29,10 +29,17 @@ measure of how much the fit depends on that choice, and it dominates where data 
 
     sigma_V(x)^2 = J(x) Sigma_V J(x)^T + delta(x)^2   (+ the prior scale past the training disc).
 
-Nothing here reads an exact reference: the noise comes from held-out transitions only. The
-calibration measured against the exact references (``docs/uncertainty.md``) is not yet what
-issue 16 asks for: at the default budget the errors are small, ray-shaped streaks that neither
-term locates (rank correlation near 0).
+The branch gap does not rank the error at the default budget (rank correlation -0.02 to 0.17)
+and its scale swings with the seed. With ``trainer.posterior.error_field`` (the default) the
+model-error term is instead the **simulated gap field**: the primitive's own policy rolled out
+from fresh starts, ``|V - V^pi|`` fitted on a B-spline, scaled by ``beta c`` (``c`` its 68%
+quantile ratio on those starts, ``beta = error_scale`` for the policy's own suboptimality, which
+no rollout sees; ``hjb_jax.learn.policy_eval.error_field``):
+
+    sigma_V(x)^2 = J(x) Sigma_V J(x)^T + (beta c e(x))^2   (+ the prior scale past the disc).
+
+Nothing here reads an exact reference: the noise comes from held-out transitions and rollouts
+only. The calibration measured against the exact references is in ``docs/uncertainty.md``.
 
 A local basis on a grid makes both information matrices block tridiagonal; their factors and
 :meth:`~hjb_jax.models.banded.BlockTridiagCholesky.selected_inverse` run in one batched sweep,
@@ -57,6 +64,7 @@ from jaxtyping import Array, Float
 
 from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.base import LinearHeads
+from hjb_jax.models.bspline import BSplineModel
 from hjb_jax.models.rows import SparseRows, combine
 
 
@@ -72,6 +80,13 @@ class PosteriorSettings:
         max_lag: longest lag of the autocorrelation time ``tau``.
         outside_ramp: metres past the training disc over which ``sigma_V`` rises to the prior
             scale ``s0`` (and stays there).
+        error_field: replace the branch gap in ``sigma_V`` by the simulated gap field
+            (:func:`hjb_jax.learn.policy_eval.error_field`: the primitive's own policy rolled
+            out from ``error_starts`` fresh starts at step ``error_dt`` for at most
+            ``error_horizon`` seconds, ``|V - V^pi|`` fitted on a B-spline of ``error_spacing``
+            and scaled by ``error_scale`` times its 68% quantile ratio). 2-D states only.
+        error_scale: ``beta``, the factor over the gap for the policy's own suboptimality
+            ``V^pi - V* >= 0``, which no rollout sees (measured, docs/uncertainty.md).
     """
 
     enabled: bool = True
@@ -79,6 +94,12 @@ class PosteriorSettings:
     noise_shrink: float = 20.0
     max_lag: int = 25
     outside_ramp: float = 1.0
+    error_field: bool = True
+    error_starts: int = 5000
+    error_dt: float = 0.02
+    error_horizon: float = 16.0
+    error_spacing: float = 0.3
+    error_scale: float = 1.5
 
 
 class CellCovariance(eqx.Module):
@@ -123,6 +144,9 @@ class Posterior(eqx.Module):
         outside_ramp: () metres over which the std rises to the prior scale past the disc.
         noise_rms: () root-mean-square held-out Eq. (6) residual (diagnostic).
         tau: () the residuals' autocorrelation time in steps (diagnostic).
+        error_field: the fitted field of ``|V - V^pi|`` (one head on the training disc), or None
+            (``trainer.posterior.error_field=false``, or a primitive written before it existed).
+        error_scale: () ``beta c``, the field's factor in ``sigma_V`` (None with no field).
     """
 
     critic: CellCovariance | Float[Array, "n n"]
@@ -134,6 +158,8 @@ class Posterior(eqx.Module):
     outside_ramp: Float[Array, ""]
     noise_rms: Float[Array, ""]
     tau: Float[Array, ""]
+    error_field: BSplineModel | None = None
+    error_scale: Float[Array, ""] | None = None
 
     def _inside(self, x):
         """``x`` with its position pulled back onto the training disc, and the outside ramp in
@@ -145,12 +171,17 @@ class Posterior(eqx.Module):
         return xin, jnp.clip((r - self.domain_radius) / self.outside_ramp, 0.0, 1.0)
 
     def value_var(self, model: LinearHeads, x: Float[Array, "N d"]) -> Float[Array, " N"]:
-        """``sigma_V(x)^2``: (N, d) -> (N,). The Laplace term ``J Sigma J^T`` plus the branch gap
-        squared, read at the position pulled back onto the training disc, plus the prior scale
-        on a ramp past the disc."""
+        """``sigma_V(x)^2``: (N, d) -> (N,). The Laplace term ``J Sigma J^T`` plus the model-error
+        term, read at the position pulled back onto the training disc, plus the prior scale on a
+        ramp past the disc. The model-error term is ``(beta c e(x))^2`` for the simulated gap
+        field ``e`` when the posterior has one, else the branch gap squared."""
         xin, ramp = self._inside(x)
         rows = model.critic_rows(xin)
-        q = jnp.maximum(_quad(self.critic, rows), 0.0) + rows.matvec(self.gap) ** 2
+        if self.error_field is None:
+            model_err = rows.matvec(self.gap) ** 2
+        else:
+            model_err = (self.error_scale * jnp.maximum(self.error_field.value(xin[..., :2]), 0.0)) ** 2
+        q = jnp.maximum(_quad(self.critic, rows), 0.0) + model_err
         return q + ramp * self.value_scale**2
 
     def value_std(self, model: LinearHeads, x: Float[Array, "N d"]) -> Float[Array, " N"]:

@@ -201,6 +201,7 @@ def _cov_spec(cov) -> dict[str, Any]:
 def posterior_spec(post: Posterior) -> dict[str, Any]:
     """JSON description of a posterior's storage, enough to rebuild its skeleton."""
     return {"critic": _cov_spec(post.critic), "actor": [_cov_spec(c) for c in post.actor],
+            "error_field": None if post.error_field is None else model_spec(post.error_field),
             "n_leaves": len(array_leaves(post))}
 
 
@@ -218,9 +219,13 @@ def _cov_skeleton(spec: dict[str, Any]):
 def _posterior_skeleton(spec: dict[str, Any]) -> Posterior:
     z = jnp.zeros((), jnp.float32)
     n = int(spec["critic"]["n"])
+    ef = spec.get("error_field")  # absent in primitives written before the field existed
+    if ef is not None and ef.get("type") != "bspline":
+        raise PrimitiveLoadError(f"posterior.error_field must be a bspline field (got type {ef.get('type')!r})")
     return Posterior(critic=_cov_skeleton(spec["critic"]), actor=tuple(_cov_skeleton(a) for a in spec["actor"]),
                      gap=jnp.zeros(n, jnp.float32), value_scale=z, policy_scale=z, domain_radius=z,
-                     outside_ramp=z, noise_rms=z, tau=z)
+                     outside_ramp=z, noise_rms=z, tau=z, error_field=None if ef is None else _skeleton(ef),
+                     error_scale=None if ef is None else z)
 
 
 def _load_posterior(d: Path, spec: dict[str, Any] | None) -> Posterior | None:

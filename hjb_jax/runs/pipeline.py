@@ -317,7 +317,36 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
     jax.block_until_ready(post)
     info.update({"posterior": "laplace+gap", "posterior_seconds": time.perf_counter() - t0,
                  "posterior_tau": float(post.tau), "posterior_noise_rms": float(post.noise_rms)})
+    if ps.error_field:
+        post = _error_field(cfg, built, model, post, info)
     return post, held
+
+
+def _error_field(cfg: C.TrainConfig, built: C.Built, model, post, info: dict):
+    """``post`` with the simulated gap field in its ``sigma_V`` (``trainer.posterior.error_field``,
+    :func:`hjb_jax.learn.policy_eval.error_field`), or unchanged with a warning when too few
+    rollouts reach the element. ``info`` receives its figures and seconds."""
+    import warnings
+
+    import equinox as eqx
+
+    from hjb_jax.learn.policy_eval import error_field
+
+    ps = cfg.trainer.posterior
+    t0 = time.perf_counter()
+    field, c, stats = error_field(model, built.env, float(built.task.discount), jax.random.PRNGKey(cfg.seed + 30_011),
+                                  ps.error_starts, ps.error_dt, ps.error_horizon, ps.error_spacing)
+    info.update({"error_field_seconds": time.perf_counter() - t0, "error_field_starts": stats["starts"],
+                 "error_field_reached": stats["reached"], "error_field_gap_rms": stats["gap_rms"]})
+    if field is None:
+        warnings.warn(f"trainer.posterior.error_field: not built ({stats['why']}); sigma_V keeps the branch gap",
+                      stacklevel=4)
+        info["error_field"] = f"not built: {stats['why']}"
+        return post
+    scale = jnp.asarray(ps.error_scale * c, jnp.float32)
+    info.update({"posterior": "laplace+gap_field", "error_field_scale": float(scale)})
+    return eqx.tree_at(lambda p: (p.error_field, p.error_scale), post, (field, scale),
+                       is_leaf=lambda v: v is None)
 
 
 def _row_residual(cfg: C.TrainConfig, built: C.Built, model, held, info: dict):
