@@ -5,7 +5,8 @@
 In one process:
 - for the static rectangle and the car at 0.8 (the default B-spline trainer, or a CI-sized one
   with ``--quick``): ``hjb-train``'s training time (compile included) and the posterior's time
-  from the same run (``posterior_seconds``, compile included: the cost a single run pays), then
+  from the same run (``posterior_seconds`` plus ``error_field_seconds``, the simulated gap field's
+  rollouts and fit: compile included, the cost a single run pays), then
   the posterior again on the same data (compiled: the cost in a sweep of same-sized elements, or
   with ``HJB_JAX_CACHE``); each as a ratio to the training time;
 - the same posterior time over the training run less its own compile (``compile_seconds``): both
@@ -96,9 +97,12 @@ def main(argv=None) -> int:
             out = Path(tmp) / name
             cfg, m = _train(over + small, out)
             warm = _posterior_again(cfg, out)
+            # the Laplace part and the error field (trainer.posterior.error_field) together: the whole posterior
+            cold = m["posterior_seconds"] + m.get("error_field_seconds", 0.0)
             rows.append({"element": name, "train_seconds": m["train_seconds"],
-                         "posterior_seconds": m["posterior_seconds"], "posterior_warm_seconds": warm,
-                         "ratio_cold": m["posterior_seconds"] / m["train_seconds"],
+                         "posterior_seconds": cold, "error_field_seconds": m.get("error_field_seconds", 0.0),
+                         "posterior_warm_seconds": warm,
+                         "ratio_cold": cold / m["train_seconds"],
                          "ratio_warm": warm / m["train_seconds"],
                          # both compiled: the training run less its own compile (metrics' compile_seconds)
                          "train_compiled_seconds": m["train_seconds"] - m["compile_seconds"],

@@ -20,7 +20,10 @@ would need (one basis evaluation per query, no rollout): ``|gap|`` at ``N`` fres
 (the simulator's start law, 30% within 1 m of the element) is fitted by ridge least squares on a
 cubic B-spline of spacing ``--field-spacing``, and that field, evaluated on the grid, is compared
 with the error: its Spearman correlation, and its coverage at k = 1, 2 after one scale ``c`` read
-off the fitting states alone (the 68% quantile of ``|gap| / field`` there; no exact solution).
+off the fitting states alone (the 68% quantile of ``|gap| / field`` there; no exact solution). The
+``--json`` record also holds the field's coverage curve (which one factor ``beta`` over it would cover k = 1 and 2) and,
+for a primitive with a posterior, ``sqrt((beta c field)^2 + J Sigma J^T)`` at ``beta = 1.5``: what
+``trainer.posterior.error_field`` stores (``hjb_jax.learn.policy_eval.error_field``).
 """
 
 from __future__ import annotations
@@ -33,24 +36,23 @@ import numpy as np
 
 
 def gap_field(prim, env, params, steps: int, n: int, spacing: float, seed: int = 123):
-    """``(field, c)``: ``x (N, 2) -> field (N,)``, the ridge fit of ``|gap|`` at ``n`` fresh starts
-    on a B-spline of ``spacing``, and its scale ``c`` (the 68% quantile of ``|gap| / field`` there)."""
+    """``(field, c)``: ``x (N, 2) -> field (N,)`` (clipped at 0), the ridge fit of ``|gap|`` at ``n``
+    fresh starts on a B-spline of ``spacing``, and its scale ``c``
+    (:func:`hjb_jax.learn.policy_eval.error_field`, what ``trainer.posterior.error_field`` stores)."""
     import jax
     import jax.numpy as jnp
 
-    from hjb_jax.element import env as envlib
-    from hjb_jax.learn.policy_eval import fit_field, value_gap
+    from hjb_jax.learn.policy_eval import error_field
 
-    starts = jax.vmap(lambda k: envlib.sample_state(env, k))(jax.random.split(jax.random.PRNGKey(seed), n))
-    gap, _, ok = jax.jit(lambda m, p, x: value_gap(m, p, x, steps, prim.discount))(prim.model, params, starts)
-    ok = np.asarray(ok)
-    X, y = np.asarray(starts)[ok], np.abs(np.asarray(gap))[ok]
-    fitted = fit_field(X, y, float(prim.domain_radius) + 0.1, spacing)
+    dt = float(params.dt)
+    fitted, c, stats = error_field(prim.model, env, float(prim.discount), jax.random.PRNGKey(seed), n, dt,
+                                   steps * dt, spacing)
+    if fitted is None:
+        raise SystemExit(f"--field: {stats['why']}")
 
     def field(x):
-        return np.maximum(np.asarray(fitted.value(jnp.asarray(x)), np.float64), 0.0)
+        return np.maximum(np.asarray(fitted.value(jnp.asarray(x, jnp.float32)), np.float64), 0.0)
 
-    c = float(np.quantile(y / np.maximum(field(X), 1e-12), 0.68))
     return field, c
 
 

@@ -104,6 +104,11 @@ def fit_field(x: Float[ArrayLike, "N 2"], y: Float[ArrayLike, " N"], radius: flo
     return fit_on_basis(BSplineModel.on_disc(radius, spacing, m=1), x, y, ridge)
 
 
+# one compiled rollout program per model structure and step count (Python ints and floats are static
+# under filter_jit), so a second field of a same-sized primitive does not compile again
+_gaps = eqx.filter_jit(value_gap)
+
+
 def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts: int, dt: float,
                 horizon: float, spacing: float) -> tuple[BSplineModel | None, float, dict]:
     """A stored field of the gap's magnitude, for ``sigma_V`` (``trainer.posterior.error_field``).
@@ -121,7 +126,7 @@ def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts:
     ep = evaluation_params(params, dt=dt)
     starts = jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n_starts))
     steps = max(1, int(round(horizon / dt)))
-    gap, _, ok = eqx.filter_jit(lambda m, p, x: value_gap(m, p, x, steps, discount))(model, ep, starts)
+    gap, _, ok = _gaps(model, ep, starts, steps, float(discount))
     ok = np.asarray(ok)
     X, y = np.asarray(starts)[ok][:, :2], np.abs(np.asarray(gap, np.float64))[ok]
     stats = {"starts": int(n_starts), "reached": int(ok.sum()),
