@@ -29,6 +29,7 @@ TIMEOUT = 120  # seconds per command; the whole module takes about 35 s on 2 cor
 # the default model (the sparse B-spline critic) on a coarse grid and a few thousand transitions
 # (40 envs x 50 steps): seconds, not minutes
 TINY_TRAIN = ["trainer.n_envs=40", "trainer.n_steps=50", "model.knot_spacing=1.0", "model.refine=1",
+              "trainer.posterior.error_field=false",  # the field is tested in test_posterior; ~9 s here
               "figures=false", "progress=false"]
 
 

@@ -135,6 +135,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     check_int_at_least("trainer.posterior.error_starts", po.error_starts, 100)
     for k in ("error_horizon", "error_scale"):
         check_positive(f"trainer.posterior.{k}", getattr(po, k))
+    if po.error_unreached not in ("skip", "bound"):
+        raise ConfigError(f"trainer.posterior.error_unreached must be skip or bound (got {po.error_unreached!r})")
     if not (isinstance(po.error_dt, (int, float)) and 0 < po.error_dt <= 0.1):
         raise ConfigError(f"trainer.posterior.error_dt must be in (0, 0.1] seconds (got {po.error_dt!r})")
     if not (isinstance(po.error_spacing, (int, float)) and 0.1 <= po.error_spacing <= 2.0):

@@ -110,30 +110,48 @@ _gaps = eqx.filter_jit(value_gap)
 
 
 def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts: int, dt: float,
-                horizon: float, spacing: float) -> tuple[BSplineModel | None, float, dict]:
+                horizon: float, spacing: float, unreached: str = "skip") -> tuple[BSplineModel | None, float, dict]:
     """A stored field of the gap's magnitude, for ``sigma_V`` (``trainer.posterior.error_field``).
 
     ``n_starts`` fresh starts of the exploration's start law (``params``: uniform in the disc, a
     share within ``near_band`` of the element), the model's own policy simulated from each at step
     ``dt`` for at most ``horizon`` seconds (:func:`value_gap`), ``|V - V^pi|`` at those that reach
-    the element fitted on a cubic B-spline of ``spacing`` over the disc (:func:`fit_field`), and its
-    scale ``c``: the 68% quantile of ``|gap| / field`` over the same starts (no exact solution).
+    the element (``unreached="skip"``) or also its lower bound ``max(J - V, 0)`` at those that do
+    not (``"bound"``; ``J``: the cost paid until the rollout stopped, ``<= V^pi``), fitted on a cubic
+    B-spline of ``spacing`` over the disc (:func:`fit_field`), and its scale ``c``: the 68% quantile
+    of ``y / field`` over the fitted starts (no exact solution).
+
+    ``"bound"`` is the honest error bar where the policy fails, and it is large there: measured on
+    a 5,000-transition car whose policy fails from 56% of the grid, it lifted calibration (k = 1 /
+    2 coverage 0.52 / 0.54 -> 0.99 / 1.00, Spearman 0.01 -> 0.84), but ``hjb-compose
+    risk.kappa=2 risk.mode=chance`` then found its rows infeasible on 51% of steps and collided on
+    92% of 200 seeds (0 with ``"skip"``): the composer has no graded fallback for risk rows yet, so
+    ``"skip"`` is the default (docs/uncertainty.md).
 
     Returns ``(field, c, stats)``: ``field.value(x)`` (N, 2) -> (N,) (may dip below 0 between data:
     clip it), or None with ``stats["why"]`` when fewer than 100 starts reach the element;
-    ``stats``: ``starts``, ``reached``, ``gap_rms``.
+    ``stats``: ``starts``, ``reached``, ``gap_rms`` (over the starts that reached the element).
     """
     ep = evaluation_params(params, dt=dt)
     starts = jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n_starts))
     steps = max(1, int(round(horizon / dt)))
     gap, _, ok = _gaps(model, ep, starts, steps, float(discount))
-    ok = np.asarray(ok)
-    X, y = np.asarray(starts)[ok][:, :2], np.abs(np.asarray(gap, np.float64))[ok]
+    ok, gap = np.asarray(ok), np.asarray(gap, np.float64)
+    if unreached not in ("skip", "bound"):
+        raise ValueError(f"error_field: unreached must be 'skip' or 'bound' (got {unreached!r})")
+    # A rollout that does not reach the element still paid J so far, and V^pi >= J (costs are >= 0),
+    # so |V - V^pi| >= max(J - V, 0): "bound" fits that lower bound there. "skip" leaves those starts
+    # out: the field then holds where the policy works and misses where it does not (an
+    # under-trained car's policy failed from 24-56% of the evaluation grid, where its V errs 5-10x more).
+    y = np.where(ok, np.abs(gap), np.maximum(-gap, 0.0))
+    X = np.asarray(starts)[:, :2]
     stats = {"starts": int(n_starts), "reached": int(ok.sum()),
-             "gap_rms": float(np.sqrt(np.mean(y**2))) if len(y) else float("nan")}
-    if len(y) < 100:
-        stats["why"] = (f"only {len(y)} of {n_starts} rollouts of the learned policy reached the element within "
-                        f"{horizon:g} s")
+             "gap_rms": float(np.sqrt(np.mean(y[ok] ** 2))) if ok.any() else float("nan")}
+    if unreached == "skip":
+        X, y = X[ok], y[ok]
+    if ok.sum() < 100:
+        stats["why"] = (f"only {int(ok.sum())} of {n_starts} rollouts of the learned policy reached the element "
+                        f"within {horizon:g} s")
         return None, float("nan"), stats
     fitted = fit_field(X, y, float(params.domain_radius) + 0.1, spacing)
     fx = np.maximum(np.asarray(fitted.value(jnp.asarray(X, jnp.float32)), np.float64), 0.0)

@@ -335,7 +335,8 @@ def _error_field(cfg: C.TrainConfig, built: C.Built, model, post, info: dict):
     ps = cfg.trainer.posterior
     t0 = time.perf_counter()
     field, c, stats = error_field(model, built.env, float(built.task.discount), jax.random.PRNGKey(cfg.seed + 30_011),
-                                  ps.error_starts, ps.error_dt, ps.error_horizon, ps.error_spacing)
+                                  ps.error_starts, ps.error_dt, ps.error_horizon, ps.error_spacing,
+                                  unreached=ps.error_unreached)
     info.update({"error_field_seconds": time.perf_counter() - t0, "error_field_starts": stats["starts"],
                  "error_field_reached": stats["reached"], "error_field_gap_rms": stats["gap_rms"]})
     if field is None:
