@@ -106,8 +106,8 @@ def test_error_field_recovers_a_known_lift_and_refuses_a_policy_that_never_arriv
     """``error_field`` (what ``trainer.posterior.error_field`` stores): with the exact u* and V lifted by
     a known bump, the fitted field of ``|V - V^pi|`` is the bump (its peak 0.3 at (3, 1), 0 far from
     it; measured 0.300 and 0.233 at (3, 1) and (2.6, 1.3) against 0.300 and 0.234, c = 1.04, with
-    2,000 starts on a 0.5 m basis); where the policy stalls, ``unreached="bound"`` fits the lower
-    bound ``J - V`` of the gap that its unfinished rollouts give (the default leaves them out);
+    2,000 starts on a 0.5 m basis); where the policy stalls, it fits the lower bound ``J - V`` of
+    the gap that its unfinished rollouts give (``unreached="skip"`` leaves them out);
     with a policy that never reaches
     the element, no field is built and the reason is given."""
     from hjb_jax.learn.policy_eval import error_field
@@ -148,15 +148,15 @@ def test_error_field_recovers_a_known_lift_and_refuses_a_policy_that_never_arriv
     # standing still for 8 s pays J = q (1 - e^(-0.8)) / lambda = 2.75 <= V^pi, so the field holds the
     # lower bound J - V where the policy stalls and about 0 where it works (measured 0.952 and 1.110
     # against 0.953 and 1.113, and 0.0003 and 0.007; 1,000 of 2,000 reached)
-    field, c, stats = error_field(Stalls(), env, 0.1, jax.random.PRNGKey(1), 2000, 0.05, 8.0, 0.5, unreached="bound")
+    field, c, stats = error_field(Stalls(), env, 0.1, jax.random.PRNGKey(1), 2000, 0.05, 8.0, 0.5)
     assert 0.3 < stats["reached"] / stats["starts"] < 0.7
     pts = jnp.asarray([[-4.0, 0.0], [-3.0, 2.5], [4.0, 0.0], [3.0, -2.5]])
     e, V = np.asarray(field.value(pts)), np.asarray(prim.model.value(pts))
     bound = 0.5 * (1 - np.exp(-0.8)) / 0.1 - V
     assert np.all(np.abs(e[:2] - bound[:2]) < 0.05 * bound[:2]), (e, bound)
     assert np.all(np.abs(e[2:]) < 0.02), e
-    # the default leaves the unfinished rollouts out: the field then misses where the policy stalls
-    skip, _, _ = error_field(Stalls(), env, 0.1, jax.random.PRNGKey(1), 2000, 0.05, 8.0, 0.5)
+    # "skip" leaves the unfinished rollouts out: the field then misses where the policy stalls
+    skip, _, _ = error_field(Stalls(), env, 0.1, jax.random.PRNGKey(1), 2000, 0.05, 8.0, 0.5, unreached="skip")
     assert np.all(np.asarray(skip.value(pts))[:2] < 0.5 * bound[:2])
     with pytest.raises(ValueError, match="unreached must be"):
         error_field(Stalls(), env, 0.1, jax.random.PRNGKey(1), 200, 0.05, 8.0, 0.5, unreached="zero")

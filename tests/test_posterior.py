@@ -217,7 +217,7 @@ def test_kappa_zero_is_todays_composer_and_margin_is_a_raised_level(trained):
     kappa = 1.5
     margin = _scene(prim, risk_kappa=kappa, risk_mode="margin")
     chance = _scene(prim, risk_kappa=kappa, risk_mode="chance")
-    tighter = 0
+    tighter = same = 0
     for s in states:
         u0, i0 = step(base, s, car)
         u1, i1 = step(zero, s, car)
@@ -231,15 +231,49 @@ def test_kappa_zero_is_todays_composer_and_margin_is_a_raised_level(trained):
         # margin: the same composer with V_min raised by kappa sigma_V at this state
         sv = float(prim.value_std(jnp.asarray(s)[None])[0])
         raised = _scene(prim, V_min=0.6 + kappa * sv, risk_kappa=0.0)
+        # (where that raised level leaves no input in the ball, the risk step relaxes its tightening
+        # instead: test_infeasible_risk_rows_are_relaxed_not_dropped)
         _, im = step(margin, s, car)
         _, ir = step(raised, s, car)
-        np.testing.assert_allclose(np.asarray(im.rhs), np.asarray(ir.rhs), rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(np.asarray(im.h), np.asarray(ir.h), rtol=1e-5, atol=1e-6)
+        if float(im.risk_scale) == 1.0:
+            np.testing.assert_allclose(np.asarray(im.rhs), np.asarray(ir.rhs), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(np.asarray(im.h), np.asarray(ir.h), rtol=1e-5, atol=1e-6)
+            same += 1
+        else:
+            assert not bool(ir.feasible) and bool(im.feasible)
         _, ic = step(chance, s, car)
         if bool(i0.active[0]):
             assert float(ic.rhs[0]) < float(i0.rhs[0]) and float(im.rhs[0]) < float(i0.rhs[0])
             tighter += 1
-    assert tighter >= 3
+    assert tighter >= 3 and same >= 3
+
+
+def test_infeasible_risk_rows_are_relaxed_not_dropped(trained):
+    """When the tightened row has no solution in ``|u| <= u_max``, the step keeps the largest share of
+    the tightening in ``RISK_LADDER`` that has one and reports it (``info.risk_scale``), down to the
+    untightened rows (``kappa = 0``'s answer)."""
+    prim = load_primitive(trained[0])
+    step = jax.jit(Cm.compose_step)
+    car = np.zeros((1, 2), np.float32)
+    s = np.asarray([0.5, -2.2], np.float32)
+    u0, i0 = step(_scene(prim), s, car)
+    assert bool(i0.active[0]) and bool(i0.feasible) and float(i0.risk_scale) == 1.0
+    b0, a = float(i0.rhs[0]), np.asarray(i0.G[0])
+    _, i1 = step(_scene(prim, risk_kappa=1.0, risk_mode="chance"), s, car)
+    sd = b0 - float(i1.rhs[0])  # the row's std at this state, read at u_goal
+    assert sd > 0 and float(i1.risk_scale) == 1.0
+    # a kappa whose full tightening leaves no input in the ball (the row needs rhs >= -u_max |a|)
+    # but whose half does
+    k = 1.5 * (b0 + 1.0 * np.linalg.norm(a)) / sd
+    uh, ih = step(_scene(prim, risk_kappa=float(k), risk_mode="chance"), s, car)
+    assert float(ih.risk_scale) == 0.5 and bool(ih.feasible)
+    np.testing.assert_allclose(float(ih.rhs[0]), b0 - 0.5 * k * sd, rtol=1e-4, atol=1e-5)
+    assert float(a @ np.asarray(uh)) <= float(ih.rhs[0]) + 1e-4
+    # no share but 0 is feasible: the kappa = 0 answer
+    uz, iz = step(_scene(prim, risk_kappa=1e5, risk_mode="chance"), s, car)
+    assert float(iz.risk_scale) == 0.0
+    np.testing.assert_allclose(np.asarray(uz), np.asarray(u0), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(iz.rhs), np.asarray(i0.rhs), rtol=1e-6, atol=1e-6)
 
 
 def test_risk_settings_are_checked():

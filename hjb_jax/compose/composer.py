@@ -218,6 +218,10 @@ class ComposeInfo(NamedTuple):
             input ``w = R^{1/2} u`` where the robot's ``R`` is not ``I``).
         deadlock: () bool, the deadlock rule replaced ``u_g`` at this step (``deadlock=tangent``;
             always False otherwise and for the oracle).
+        risk_scale: () the share of the risk tightening that the step kept (``risk.kappa > 0``):
+            1 when the tightened rows have a solution (or when not even the untightened rows
+            have one), less when they had to be relaxed (:func:`_relaxed_risk_solve`), 0 for the
+            untightened rows; 1 at ``kappa = 0``.
     """
 
     V: Float[Array, " J"]
@@ -229,6 +233,7 @@ class ComposeInfo(NamedTuple):
     feasible: Bool[Array, ""]
     violation: Float[Array, ""]
     deadlock: Bool[Array, ""] = False
+    risk_scale: Float[Array, ""] = 1.0
 
 
 def make_composer(elements: Sequence[ElementSpec], *, p: float = 1.0, c: float | Sequence[float] = 1.0,
@@ -567,16 +572,18 @@ def _risk_rows(composer: Composer, prim: Primitive, x, V, us, c, V_min, u_nom_el
     chance row is a second-order cone in ``u``; read at ``u_nom`` it stays one half-plane, so
     the exact two-input solver still applies).
 
-    Returns ``a (n, m), b (n,), h (n,)``."""
+    Returns ``a (n, m), b (n,), h (n,), b0 (n,)``: ``b0`` is the untightened offset of Eq. (11)
+    (``kappa = 0``), from which the step relaxes the tightening when the rows are infeasible."""
     k = composer.risk_kappa
     sv = prim.value_std(x)
+    a, b0, h0 = cbf_row(V, us, prim, c, composer.p, V_min, composer.v_floor, composer.sign)
     if composer.risk_mode == "margin":
-        return cbf_row(V, us, prim, c, composer.p, V_min + k * sv, composer.v_floor, composer.sign)
-    a, b, h = cbf_row(V, us, prim, c, composer.p, V_min, composer.v_floor, composer.sign)
+        a, b, h = cbf_row(V, us, prim, c, composer.p, V_min + k * sv, composer.v_floor, composer.sign)
+        return a, b, h, b0
     su = prim.policy_std(x)
     du = _vec_mat(u_nom_elem - us, prim.cost.R)
     var = ((c + prim.discount) * sv) ** 2 + jnp.sum((du * su) ** 2, -1)
-    return a, b - k * jnp.sqrt(var), h
+    return a, b0 - k * jnp.sqrt(var), h0, b0
 
 
 def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
@@ -584,7 +591,8 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     its stacked relative states), returned in ``element_positions`` order. ``u_goal``: the goal
     input in the robot's input (read by ``risk_mode=chance`` only).
 
-    Returns ``V, h, active, G, rhs, lost``: (J,), (J,), (J,) bool, (J, m), (J,), () bool."""
+    Returns ``V, h, active, G, rhs, lost, rhs0``: (J,), (J,), (J,) bool, (J, m), (J,), () bool, (J,);
+    ``rhs0``: the right-hand sides without the risk tightening (``rhs`` itself at ``kappa = 0``)."""
     robot = composer.robot
     m = int(robot.input_dim)
     parts = []
@@ -595,12 +603,14 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         V, us = prim.value_policy(x, grp.speed) if grp.speed is not None else prim.model.value_policy(x)
         if composer.risk_kappa > 0:
             u_nom = jax.vmap(robot.input_to_element_frame, in_axes=(None, 0))(u_goal, grp.heading)
-            a_loc, b, h = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
+            a_loc, b, h, b0 = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
         else:
             a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                                   composer.sign)
+            b0 = b
         if composer.row_residual:
-            b = b + (prim.row_correction(x, grp.speed) if grp.speed is not None else prim.row_correction(x))
+            corr = prim.row_correction(x, grp.speed) if grp.speed is not None else prim.row_correction(x)
+            b, b0 = b + corr, b0 + corr
         a = from_element_frame(robot, a_loc, grp.heading)
         ok = jnp.isfinite(b)
         for k in range(m):
@@ -608,19 +618,20 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         in_domain = jnp.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) <= prim.domain_radius - composer.domain_margin
         active = in_domain & ok
         parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
-                      jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok))
+                      jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok,
+                      jnp.where(active, b0, 1.0)))
     if not parts:
         J = composer.n_obstacles
         z = jnp.zeros(J, jnp.float32)
         return z, z, jnp.zeros(J, bool), jnp.zeros((J, m), jnp.float32), jnp.ones(J, jnp.float32), \
-            jnp.zeros((), bool)
+            jnp.zeros((), bool), jnp.ones(J, jnp.float32)
     order = np.concatenate([np.asarray(g.index, np.int64) for g in composer.groups])
     out = [jnp.concatenate(cols) if len(cols) > 1 else cols[0] for cols in zip(*parts)]
     if not np.array_equal(order, np.arange(order.size)):  # back to element_positions order
         inv = np.argsort(order)
         out = [o[inv] for o in out]
-    V, h, active, G, rhs, lost = out
-    return V, h, active, G, rhs, jnp.any(lost)
+    V, h, active, G, rhs, lost, rhs0 = out
+    return V, h, active, G, rhs, jnp.any(lost), rhs0
 
 
 def _pull_back_state(x: Float[Array, " n"], radius) -> Float[Array, " n"]:
@@ -674,12 +685,16 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     for k in range(1, u_goal.shape[0]):
         finite = finite & jnp.isfinite(u_goal[k])
     u_goal = jnp.where(finite, u_goal, 0.0)
-    V_all, h_all, act_all, G, rhs, lost = _group_rows(composer, agent_state, pos, u_goal)
+    V_all, h_all, act_all, G, rhs, lost, rhs0 = _group_rows(composer, agent_state, pos, u_goal)
     if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
         w_goal, Gw = _mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G)
     else:
         w_goal, Gw = u_goal, G
-    sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
+    risk_scale = jnp.ones((), jnp.float32)
+    if composer.risk_kappa > 0:
+        sol, rhs, risk_scale = _relaxed_risk_solve(w_goal, Gw, rhs, rhs0, composer.u_max)
+    else:
+        sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
     stuck = jnp.zeros((), bool)
     if composer.deadlock == "tangent" and composer.n_obstacles > 0:  # no row, no equilibrium to break
         away = None
@@ -697,8 +712,29 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     # then False. With a NaN agent position every row is out and u = 0.
     inputs_ok = jnp.all(jnp.isfinite(agent_state)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
     info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
-                       feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation, deadlock=stuck)
+                       feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation, deadlock=stuck,
+                       risk_scale=risk_scale)
     return sol.u, info
+
+
+# The shares of the risk tightening tried, in order, when the tightened rows have no solution.
+RISK_LADDER = (1.0, 0.5, 0.25, 0.0)
+
+
+def _relaxed_risk_solve(w_goal, G, rhs, rhs0, u_max):
+    """The QP with the risk-tightened rows ``rhs``, or, when it has no solution, with the largest
+    share ``t`` of :data:`RISK_LADDER` of the tightening that does (``rhs0 - t (rhs0 - rhs)``; the
+    rows themselves stay, down to the untightened ones at ``t = 0``). When no share has a solution,
+    not even the untightened rows, the tightened rows' own least-violation answer (``t = 1``,
+    ``feasible`` False), as without the ladder. One batched solve of the ladder (m = 2: a few
+    microseconds each).
+
+    Returns ``(sol, rhs_used, t)``; ``t`` is what :attr:`ComposeInfo.risk_scale` reports."""
+    ts = jnp.asarray(RISK_LADDER, rhs.dtype)
+    rhs_t = rhs0[None] - ts[:, None] * (rhs0 - rhs)[None]
+    sols = jax.vmap(lambda r: qcqp.solve(w_goal, G, r, u_max))(rhs_t)
+    idx = jnp.argmax(sols.feasible)  # the first feasible share; 0 (t = 1) when there is none
+    return jax.tree.map(lambda a: a[idx], sols), rhs_t[idx], ts[idx]
 
 
 def _tangent_goal(sol, w_goal, G, rhs, active, moving, u_max, progress: float = 0.1, slack_tol: float = 1e-3,

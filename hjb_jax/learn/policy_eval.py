@@ -110,23 +110,23 @@ _gaps = eqx.filter_jit(value_gap)
 
 
 def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts: int, dt: float,
-                horizon: float, spacing: float, unreached: str = "skip") -> tuple[BSplineModel | None, float, dict]:
+                horizon: float, spacing: float, unreached: str = "bound") -> tuple[BSplineModel | None, float, dict]:
     """A stored field of the gap's magnitude, for ``sigma_V`` (``trainer.posterior.error_field``).
 
     ``n_starts`` fresh starts of the exploration's start law (``params``: uniform in the disc, a
     share within ``near_band`` of the element), the model's own policy simulated from each at step
     ``dt`` for at most ``horizon`` seconds (:func:`value_gap`), ``|V - V^pi|`` at those that reach
-    the element (``unreached="skip"``) or also its lower bound ``max(J - V, 0)`` at those that do
-    not (``"bound"``; ``J``: the cost paid until the rollout stopped, ``<= V^pi``), fitted on a cubic
+    the element and its lower bound ``max(J - V, 0)`` at those that do not (``unreached="bound"``;
+    ``"skip"`` leaves them out; ``J``: the cost paid until the rollout stopped, ``<= V^pi``), fitted on a cubic
     B-spline of ``spacing`` over the disc (:func:`fit_field`), and its scale ``c``: the 68% quantile
     of ``y / field`` over the fitted starts (no exact solution).
 
-    ``"bound"`` is the honest error bar where the policy fails, and it is large there: measured on
-    a 5,000-transition car whose policy fails from 56% of the grid, it lifted calibration (k = 1 /
-    2 coverage 0.52 / 0.54 -> 0.99 / 1.00, Spearman 0.01 -> 0.84), but ``hjb-compose
-    risk.kappa=2 risk.mode=chance`` then found its rows infeasible on 51% of steps and collided on
-    92% of 200 seeds (0 with ``"skip"``): the composer has no graded fallback for risk rows yet, so
-    ``"skip"`` is the default (docs/uncertainty.md).
+    ``"bound"`` (the pipeline's default) is the honest error bar where the policy fails, and it is
+    large there: on a 5,000-transition car whose policy fails from 56% of the grid it lifted
+    calibration (k = 1 / 2 coverage 0.52 / 0.54 -> 0.99 / 1.00, Spearman 0.01 -> 0.84). The
+    composer relaxes risk rows that it makes infeasible (``compose.composer._relaxed_risk_solve``;
+    without that, ``risk.kappa=2 risk.mode=chance`` collided on 92% of 200 crossings with it).
+    ``"skip"`` fits the starts that arrived only (docs/uncertainty.md).
 
     Returns ``(field, c, stats)``: ``field.value(x)`` (N, 2) -> (N,) (may dip below 0 between data:
     clip it), or None with ``stats["why"]`` when fewer than 100 starts reach the element;

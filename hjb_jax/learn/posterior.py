@@ -87,8 +87,9 @@ class PosteriorSettings:
             and scaled by ``error_scale`` times its 68% quantile ratio). 2-D states only.
         error_scale: ``beta``, the factor over the gap for the policy's own suboptimality
             ``V^pi - V* >= 0``, which no rollout sees (measured, docs/uncertainty.md).
-        error_unreached: ``skip`` (default) or ``bound``: what the field reads at the starts
-            whose rollout does not reach the element (``error_field``'s ``unreached``).
+        error_unreached: ``bound`` (default: the lower bound ``max(J - V, 0)`` of the gap) or
+            ``skip``: what the field reads at the starts whose rollout does not reach the element
+            (``error_field``'s ``unreached``).
     """
 
     enabled: bool = True
@@ -102,7 +103,7 @@ class PosteriorSettings:
     error_horizon: float = 16.0
     error_spacing: float = 0.3
     error_scale: float = 1.5
-    error_unreached: str = "skip"
+    error_unreached: str = "bound"
 
 
 class CellCovariance(eqx.Module):
