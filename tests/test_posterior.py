@@ -150,7 +150,9 @@ def test_a_trained_primitive_has_finite_positive_error_bars_wide_outside(trained
 def test_the_error_field_is_the_model_error_term_and_old_posteriors_keep_the_branch_gap(trained, tmp_path):
     """With ``trainer.posterior.error_field`` (the default) ``sigma_V^2`` inside the disc is the Laplace
     term plus ``(scale max(e, 0))^2`` for the stored gap field ``e``; a posterior written before the
-    field existed (no ``error_field`` in its spec) loads and keeps the branch gap."""
+    field existed (no ``error_field`` in its spec) loads and keeps the branch gap. The field ranks the
+    error: on this CI-sized car measured coverage 0.90 / 0.96 / 0.97 at k = 1 / 2 / 3 and Spearman
+    0.71 (the branch gap ranked default primitives at -0.02 to 0.17); bar k = 2 >= 0.85, Spearman >= 0.5."""
     import equinox as eqx
 
     from hjb_jax.learn.posterior import _quad
@@ -160,6 +162,7 @@ def test_the_error_field_is_the_model_error_term_and_old_posteriors_keep_the_bra
     post = prim.posterior
     assert post.error_field is not None and m["error_field_reached"] >= 0.95 * m["error_field_starts"]
     assert m["error_field_scale"] == pytest.approx(float(post.error_scale)) and float(post.error_scale) > 0
+    assert m["value_coverage_2"] >= 0.85 and m["value_std_spearman"] >= 0.5, m
     rng = np.random.default_rng(1)
     pts = jnp.asarray(rng.uniform(-3.5, 3.5, (300, 2)), jnp.float32)
     rows = prim.model.critic_rows(pts)

@@ -132,13 +132,13 @@ def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts:
     clip it), or None with ``stats["why"]`` when fewer than 100 starts reach the element;
     ``stats``: ``starts``, ``reached``, ``gap_rms`` (over the starts that reached the element).
     """
+    if unreached not in ("skip", "bound"):  # before any rollout
+        raise ValueError(f"error_field: unreached must be 'skip' or 'bound' (got {unreached!r})")
     ep = evaluation_params(params, dt=dt)
     starts = jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n_starts))
     steps = max(1, int(round(horizon / dt)))
     gap, _, ok = _gaps(model, ep, starts, steps, float(discount))
     ok, gap = np.asarray(ok), np.asarray(gap, np.float64)
-    if unreached not in ("skip", "bound"):
-        raise ValueError(f"error_field: unreached must be 'skip' or 'bound' (got {unreached!r})")
     # A rollout that does not reach the element still paid J so far, and V^pi >= J (costs are >= 0),
     # so |V - V^pi| >= max(J - V, 0): "bound" fits that lower bound there. "skip" leaves those starts
     # out: the field then holds where the policy works and misses where it does not (an
