@@ -109,6 +109,17 @@ def fit_field(x: Float[ArrayLike, "N 2"], y: Float[ArrayLike, " N"], radius: flo
 _gaps = eqx.filter_jit(value_gap)
 
 
+# the fitted field at its own starts, compiled (eagerly, one dispatch per op: 1.2 s)
+_field_value = eqx.filter_jit(lambda field, x: field.value(x))
+
+
+@eqx.filter_jit
+def _starts(params: envlib.EnvParams, key, n: int) -> Float[Array, "n d"]:
+    """``n`` start states of the exploration's start law, one compiled program (run eagerly, the
+    vmapped rejection sampler dispatched its ops one by one: 2.8 s of a 7.7 s field)."""
+    return jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n))
+
+
 def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts: int, dt: float,
                 horizon: float, spacing: float, unreached: str = "bound") -> tuple[BSplineModel | None, float, dict]:
     """A stored field of the gap's magnitude, for ``sigma_V`` (``trainer.posterior.error_field``).
@@ -135,7 +146,7 @@ def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts:
     if unreached not in ("skip", "bound"):  # before any rollout
         raise ValueError(f"error_field: unreached must be 'skip' or 'bound' (got {unreached!r})")
     ep = evaluation_params(params, dt=dt)
-    starts = jax.vmap(lambda k: envlib.sample_state(params, k))(jax.random.split(key, n_starts))
+    starts = _starts(params, key, n_starts)
     steps = max(1, int(round(horizon / dt)))
     gap, _, ok = _gaps(model, ep, starts, steps, float(discount))
     ok, gap = np.asarray(ok), np.asarray(gap, np.float64)
@@ -154,6 +165,6 @@ def error_field(model, params: envlib.EnvParams, discount: float, key, n_starts:
                         f"within {horizon:g} s")
         return None, float("nan"), stats
     fitted = fit_field(X, y, float(params.domain_radius) + 0.1, spacing)
-    fx = np.maximum(np.asarray(fitted.value(jnp.asarray(X, jnp.float32)), np.float64), 0.0)
+    fx = np.maximum(np.asarray(_field_value(fitted, jnp.asarray(X, jnp.float32)), np.float64), 0.0)
     c = float(np.quantile(y / np.maximum(fx, 1e-12), 0.68))
     return fitted, c, stats

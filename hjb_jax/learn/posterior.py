@@ -309,11 +309,8 @@ def fit_posterior(model: LinearHeads, tr, held, task, s: PosteriorSettings, doma
 
     Runs in float64 inside a scoped ``jax.enable_x64`` (the information matrices of 400,000 rows
     lose the small eigenvalues in float32) and returns float32 arrays."""
-    with jax.enable_x64(True):
-        f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
-        model64, tr64, held64, task64 = jax.tree.map(f64, (model, tr, held, task))
-        post = _fit_jit(model64, tr64, held64, task64, astuple(s), float(domain_radius))
-    return jax.tree.map(lambda a: a.astype(jnp.float32) if eqx.is_inexact_array(a) else a, post)
+    with jax.enable_x64(True):  # the casts run inside the one compiled program (eagerly: one dispatch per leaf)
+        return _fit_jit(model, tr, held, task, astuple(s), float(domain_radius))
 
 
 def residual(model, tr, task):
@@ -324,9 +321,14 @@ def residual(model, tr, task):
     return transition_residual(model, tr, task.cost, task.discount)
 
 
+def _cast(tree, dtype):
+    return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, tree)
+
+
 @eqx.filter_jit
 def _fit_jit(model, tr, held, task, settings: tuple, radius: float):
-    return _fit64(model, tr, held, task, PosteriorSettings(*settings), radius)
+    post = _fit64(*_cast((model, tr, held, task), jnp.float64), PosteriorSettings(*settings), radius)
+    return _cast(post, jnp.float32)
 
 
 def _critic_information(model, tr, us, task, noise, contact_noise, s0):

@@ -289,7 +289,8 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
     maximal subsolution of that epoch is the trained head); the held-out episodes, as many, come
     from a key no epoch uses. ``data`` (leading shape ``(T, E)``): the training transitions
     instead (``env.start=uncertainty``: every round's). ``info`` receives the timing and the noise
-    model's figures."""
+    model's figures: ``posterior_seconds`` (the last epoch's batch drawn again, and the fit) and
+    ``held_out_seconds`` apart (the held-out draw, which a run without the posterior makes too)."""
     import warnings
 
     from hjb_jax.learn.posterior import fit_posterior
@@ -305,12 +306,14 @@ def _posterior(cfg: C.TrainConfig, built: C.Built, model, info: dict, data=None)
                       "the primitive has no value_std", stacklevel=3)
         info["posterior"] = "not built (state dimension > 2)"
         return None, None
+    # the held-out draw first: the row residual and the evaluation read it too (a run without the
+    # posterior draws it all the same), and it compiles the exploration program that the last
+    # epoch's batch then reuses
     t0 = time.perf_counter()
-    if data is None:
-        tr = last_epoch_batch(cfg, built)
-    else:
-        tr = envlib.flatten(data)
-    held = _held_out(cfg, built)
+    held = jax.block_until_ready(_held_out(cfg, built))
+    info["held_out_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tr = last_epoch_batch(cfg, built) if data is None else envlib.flatten(data)
     if t.subsolution.midpoint:
         tr = midpoints(tr)
     post = fit_posterior(model, tr, held, built.task, ps, built.env.domain_radius)
