@@ -365,6 +365,12 @@ def test_cbf_violation_metric_by_hand():
     assert m["infeasible_rate"] == pytest.approx(0.25)
     assert m["min_clearance"] == pytest.approx(0.2) and m["success_rate"] == 1.0
     assert m["mean_steps_to_goal"] == 4.0
+    assert "risk_relaxed_rate" not in m  # an episode without the record
+    # the risk rows' relaxation (ComposeInfo.risk_scale): counted over the steps taken only
+    ep2 = ep._replace(alive=np.array([[1, 1, 1, 0]], bool), risk_scale=np.array([[1.0, 0.5, 0.0, 0.25]]))
+    m2 = S.episode_metrics(ep2, c=np.array([1.0]), dt=0.1, cbf_tol=0.01)
+    assert m2["risk_relaxed_rate"] == pytest.approx(2 / 3) and m2["risk_scale_mean"] == pytest.approx(0.5)
+    assert m2["risk_relaxed_episodes"] == 1
 
 
 def test_street_crossing_oracle_and_exact_composer(car, goal):
@@ -382,6 +388,7 @@ def test_street_crossing_oracle_and_exact_composer(car, goal):
     m = S.episode_metrics(ep, np.asarray(comp.c), cfg.dt)
     assert m["collision_rate"] == 0.0 and m["success_rate"] == 1.0
     assert m["min_clearance"] > 0.1
+    assert m["risk_relaxed_rate"] == 0.0 and m["risk_scale_mean"] == 1.0  # kappa = 0: nothing to relax
     assert m["mean_steps_to_goal"] > 105  # a straight 9 m dash would take 90 steps
     # the true car motion is simulated: cars move at 0.8 and wrap at L = 40
     d = np.asarray(ep.cars[0, 10] - ep.cars[0, 0])

@@ -277,6 +277,11 @@ def test_infeasible_risk_rows_are_relaxed_not_dropped(trained):
     assert float(iz.risk_scale) == 0.0
     np.testing.assert_allclose(np.asarray(uz), np.asarray(u0), atol=1e-6)
     np.testing.assert_allclose(np.asarray(iz.rhs), np.asarray(i0.rhs), rtol=1e-6, atol=1e-6)
+    # margin mode relaxes the safety value with the row: h is the level the kept share enforced
+    _, im = step(_scene(prim, risk_kappa=1e5), s, car)
+    assert float(im.risk_scale) == 0.0
+    np.testing.assert_allclose(np.asarray(im.h), np.asarray(i0.h), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(im.rhs), np.asarray(i0.rhs), rtol=1e-6, atol=1e-6)
 
 
 def test_risk_settings_are_checked():

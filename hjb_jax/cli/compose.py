@@ -71,7 +71,9 @@ def _task(cfg_dict):
     keys = ("robot", "episodes", "success_rate", "collision_rate", "timeout_rate", "min_clearance",
             "mean_steps_to_goal", "cbf_violation_rate", "infeasible_rate", "solve_us_median",
             "wall_seconds")
-    print(json.dumps({k: m[k] for k in keys}))
+    if cfg.risk.kappa > 0:  # how often the risk rows had to be relaxed
+        keys += ("risk_relaxed_rate", "risk_scale_mean")
+    print(json.dumps({k: m.get(k) for k in keys}))
     print(f"wrote {os.path.abspath(cfg.out_dir)} ({', '.join(m['files'])})")
     return m
 

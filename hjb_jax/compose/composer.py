@@ -206,7 +206,9 @@ class ComposeInfo(NamedTuple):
 
     Attributes:
         V: (J,) ``V_j`` at the agent (0 for inactive obstacles).
-        h: (J,) ``h_j = max(V_j, v_floor)^p - V_min`` (0 for inactive obstacles).
+        h: (J,) ``h_j = max(V_j, v_floor)^p - V_min`` (0 for inactive obstacles); with
+            ``risk.mode=margin``, ``V_min + t kappa sigma_V`` in place of ``V_min``, ``t`` the
+            share of the tightening the step kept (``risk_scale``).
         active: (J,) bool, obstacle inside its trusted domain (its row is in the QP).
         G: (J, m) rows of Eq. (11) in the robot's input (world frame for the integrators;
             zero rows for inactive obstacles): ``G u <= rhs``.
@@ -572,18 +574,20 @@ def _risk_rows(composer: Composer, prim: Primitive, x, V, us, c, V_min, u_nom_el
     chance row is a second-order cone in ``u``; read at ``u_nom`` it stays one half-plane, so
     the exact two-input solver still applies).
 
-    Returns ``a (n, m), b (n,), h (n,), b0 (n,)``: ``b0`` is the untightened offset of Eq. (11)
-    (``kappa = 0``), from which the step relaxes the tightening when the rows are infeasible."""
+    Returns ``a (n, m), b (n,), h (n,), b0 (n,), h0 (n,)``: ``b0`` and ``h0`` are the untightened
+    offset and safety value of Eq. (11) (``kappa = 0``), from which the step relaxes the
+    tightening when the rows are infeasible (``b - b0`` is proportional to ``h - h0``, so one
+    share relaxes both)."""
     k = composer.risk_kappa
     sv = prim.value_std(x)
     a, b0, h0 = cbf_row(V, us, prim, c, composer.p, V_min, composer.v_floor, composer.sign)
     if composer.risk_mode == "margin":
         a, b, h = cbf_row(V, us, prim, c, composer.p, V_min + k * sv, composer.v_floor, composer.sign)
-        return a, b, h, b0
+        return a, b, h, b0, h0
     su = prim.policy_std(x)
     du = _vec_mat(u_nom_elem - us, prim.cost.R)
     var = ((c + prim.discount) * sv) ** 2 + jnp.sum((du * su) ** 2, -1)
-    return a, b0 - k * jnp.sqrt(var), h0, b0
+    return a, b0 - k * jnp.sqrt(var), h0, b0, h0
 
 
 def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
@@ -591,8 +595,9 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     its stacked relative states), returned in ``element_positions`` order. ``u_goal``: the goal
     input in the robot's input (read by ``risk_mode=chance`` only).
 
-    Returns ``V, h, active, G, rhs, lost, rhs0``: (J,), (J,), (J,) bool, (J, m), (J,), () bool, (J,);
-    ``rhs0``: the right-hand sides without the risk tightening (``rhs`` itself at ``kappa = 0``)."""
+    Returns ``V, h, active, G, rhs, lost, rhs0, h0``: (J,), (J,), (J,) bool, (J, m), (J,), () bool,
+    (J,), (J,); ``rhs0`` and ``h0``: the right-hand sides and safety values without the risk
+    tightening (``rhs`` and ``h`` themselves at ``kappa = 0``)."""
     robot = composer.robot
     m = int(robot.input_dim)
     parts = []
@@ -603,11 +608,11 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         V, us = prim.value_policy(x, grp.speed) if grp.speed is not None else prim.model.value_policy(x)
         if composer.risk_kappa > 0:
             u_nom = jax.vmap(robot.input_to_element_frame, in_axes=(None, 0))(u_goal, grp.heading)
-            a_loc, b, h, b0 = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
+            a_loc, b, h, b0, h0 = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
         else:
             a_loc, b, h = cbf_row(V, us, prim, grp.c, composer.p, grp.V_min, composer.v_floor,
                                   composer.sign)
-            b0 = b
+            b0, h0 = b, h
         if composer.row_residual:
             corr = prim.row_correction(x, grp.speed) if grp.speed is not None else prim.row_correction(x)
             b, b0 = b + corr, b0 + corr
@@ -619,19 +624,19 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         active = in_domain & ok
         parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
                       jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok,
-                      jnp.where(active, b0, 1.0)))
+                      jnp.where(active, b0, 1.0), jnp.where(active, h0, 0.0)))
     if not parts:
         J = composer.n_obstacles
         z = jnp.zeros(J, jnp.float32)
         return z, z, jnp.zeros(J, bool), jnp.zeros((J, m), jnp.float32), jnp.ones(J, jnp.float32), \
-            jnp.zeros((), bool), jnp.ones(J, jnp.float32)
+            jnp.zeros((), bool), jnp.ones(J, jnp.float32), z
     order = np.concatenate([np.asarray(g.index, np.int64) for g in composer.groups])
     out = [jnp.concatenate(cols) if len(cols) > 1 else cols[0] for cols in zip(*parts)]
     if not np.array_equal(order, np.arange(order.size)):  # back to element_positions order
         inv = np.argsort(order)
         out = [o[inv] for o in out]
-    V, h, active, G, rhs, lost, rhs0 = out
-    return V, h, active, G, rhs, jnp.any(lost), rhs0
+    V, h, active, G, rhs, lost, rhs0, h0 = out
+    return V, h, active, G, rhs, jnp.any(lost), rhs0, h0
 
 
 def _pull_back_state(x: Float[Array, " n"], radius) -> Float[Array, " n"]:
@@ -685,7 +690,7 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     for k in range(1, u_goal.shape[0]):
         finite = finite & jnp.isfinite(u_goal[k])
     u_goal = jnp.where(finite, u_goal, 0.0)
-    V_all, h_all, act_all, G, rhs, lost, rhs0 = _group_rows(composer, agent_state, pos, u_goal)
+    V_all, h_all, act_all, G, rhs, lost, rhs0, h0 = _group_rows(composer, agent_state, pos, u_goal)
     if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
         w_goal, Gw = _mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G)
     else:
@@ -693,6 +698,7 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     risk_scale = jnp.ones((), jnp.float32)
     if composer.risk_kappa > 0:
         sol, rhs, risk_scale = _relaxed_risk_solve(w_goal, Gw, rhs, rhs0, composer.u_max)
+        h_all = h0 - risk_scale * (h0 - h_all)  # margin mode: the level the kept share enforced
     else:
         sol = qcqp.solve(w_goal, Gw, rhs, composer.u_max)
     stuck = jnp.zeros((), bool)

@@ -35,7 +35,10 @@ def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[st
     :func:`cbf_violations`; over steps whose successor was taken), cbf_tol,
     infeasible_rate (QP reported infeasible, over steps taken), and the deadlock rule's
     counts (``deadlock=tangent``): deadlock_steps (steps it fired), deadlock_episodes
-    (episodes where it fired) and deadlock_resolved (of those, the ones that reached the goal).
+    (episodes where it fired) and deadlock_resolved (of those, the ones that reached the goal);
+    and the risk rows' relaxation (``risk.kappa > 0``, ``ComposeInfo.risk_scale``):
+    risk_relaxed_rate (steps taken whose tightening had to be relaxed, share < 1),
+    risk_scale_mean (the share kept, over steps taken) and risk_relaxed_episodes.
     """
     status = np.asarray(ep.status)
     B = status.shape[0]
@@ -62,7 +65,18 @@ def episode_metrics(ep: Episode, c, dt: float, cbf_tol: float = 1e-2) -> dict[st
         "cbf_tol": float(cbf_tol),
         "infeasible_rate": float((~feas & alive).sum() / max(int(alive.sum()), 1)),
         **_deadlocks(ep, succ),
+        **_risk(ep),
     }
+
+
+def _risk(ep: Episode) -> dict[str, Any]:
+    if ep.risk_scale is None:
+        return {}
+    t, alive = np.asarray(ep.risk_scale), np.asarray(ep.alive)
+    relaxed = (t < 1.0) & alive
+    n = max(int(alive.sum()), 1)
+    return {"risk_relaxed_rate": float(relaxed.sum() / n), "risk_scale_mean": float(np.where(alive, t, 0.0).sum() / n),
+            "risk_relaxed_episodes": int(relaxed.any(axis=1).sum())}
 
 
 def _deadlocks(ep: Episode, succ: np.ndarray) -> dict[str, int]:

@@ -51,6 +51,8 @@ class Episode(NamedTuple):
         clearance: (T+1,) ``min_j sdf_j - agent_radius``.
         alive: (T,) bool, step k was taken (the episode had not ended before it).
         deadlock: (T,) bool, the composer's deadlock rule fired at step k.
+        risk_scale: (T,) the share of the risk tightening the composer kept at step k
+            (``ComposeInfo.risk_scale``: 1 at ``risk.kappa = 0`` and for controllers without it).
         status: () 0 timeout, 1 success, 2 collision.
         steps: () steps taken until termination (T on timeout).
     """
@@ -66,6 +68,7 @@ class Episode(NamedTuple):
     status: Int[Array, ""]
     steps: Int[Array, ""]
     deadlock: Bool[Array, " T"] | None = None
+    risk_scale: Float[Array, " T"] | None = None
 
 
 def advance(robot: Robot, state: Float[Array, " n"], u: Float[Array, " m"], dt) -> Float[Array, " n"]:
@@ -117,18 +120,19 @@ def _simulate(scene, controller, cars0, world_at, clearance_at, noise: Noise | N
         new_status = jnp.where(running, outcome, status)
         steps = jnp.where(running, k + 1, steps)
         rec = (new_state, cars_next, u, info.h, info.active, info.feasible, clear, running,
-               jnp.asarray(info.deadlock, bool) & running)
+               jnp.asarray(info.deadlock, bool) & running,
+               jnp.asarray(getattr(info, "risk_scale", 1.0), jnp.float32))
         return (new_state, new_status, steps), rec
 
     init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
     (_, status, steps), rec = jax.lax.scan(body, init, jnp.arange(scene.horizon))
-    pos, cars, u, h, active, feas, clear, alive, dead = rec
+    pos, cars, u, h, active, feas, clear, alive, dead, risk = rec
     return Episode(
         agent=jnp.concatenate([scene.start[None], pos]),
         cars=jnp.concatenate([cars0[None], cars]),
         u=u, h=h, active=active, feasible=feas,
         clearance=jnp.concatenate([clearance_at(robot.position(scene.start), cars0)[None], clear]),
-        alive=alive, status=status, steps=steps, deadlock=dead)
+        alive=alive, status=status, steps=steps, deadlock=dead, risk_scale=risk)
 
 
 def oriented(controller, world: World):
