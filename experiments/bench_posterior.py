@@ -6,8 +6,9 @@ In one process:
 - for the static rectangle and the car at 0.8 (the default B-spline trainer, or a CI-sized one
   with ``--quick``): ``hjb-train``'s training time (compile included) and the posterior's time
   from the same run (``posterior_seconds`` plus ``error_field_seconds``, the simulated gap field's
-  rollouts and fit: compile included, the cost a single run pays), then
-  the posterior again on the same data (compiled: the cost in a sweep of same-sized elements, or
+  rollouts and fit: compile included, the cost a single run pays; the held-out draw, which a run
+  without the posterior makes too, apart as ``held_out_seconds``), then the posterior again on the
+  same data (compiled, the held-out draw included: the cost in a sweep of same-sized elements, or
   with ``HJB_JAX_CACHE``); each as a ratio to the training time;
 - the same posterior time over the training run less its own compile (``compile_seconds``): both
   compiled, the cost in a sweep;
@@ -101,6 +102,8 @@ def main(argv=None) -> int:
             cold = m["posterior_seconds"] + m.get("error_field_seconds", 0.0)
             rows.append({"element": name, "train_seconds": m["train_seconds"],
                          "posterior_seconds": cold, "error_field_seconds": m.get("error_field_seconds", 0.0),
+                         # the held-out draw, apart: the row residual and the evaluation read it too
+                         "held_out_seconds": m.get("held_out_seconds", float("nan")),
                          "posterior_warm_seconds": warm,
                          "ratio_cold": cold / m["train_seconds"],
                          "ratio_warm": warm / m["train_seconds"],
