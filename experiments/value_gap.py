@@ -115,7 +115,7 @@ def measure(directory: str, dt: float, field_n: int = 0, field_spacing: float = 
                         "field_median": float(np.median(beta * s)),
                         "beta_laplace_spearman": float(spearmanr(sl, err).correlation),
                         **{f"beta_laplace_coverage_{k}": float(np.mean(err <= k * sl)) for k in (1, 2, 3)}})
-        if prim.posterior is not None:  # the field beside the posterior's own std, in quadrature
+            # the field beside the posterior's own std, in quadrature
             sb = np.sqrt(np.asarray(prim.value_std(grid)) ** 2 + s ** 2)
             out.update({"field_sigma_spearman": float(spearmanr(sb, err).correlation),
                         **{f"field_sigma_coverage_{k}": float(np.mean(err <= k * sb)) for k in (1, 2, 3)}})

@@ -73,7 +73,7 @@ def _task(cfg_dict):
             "wall_seconds")
     if cfg.risk.kappa > 0:  # how often the risk rows had to be relaxed
         keys += ("risk_relaxed_rate", "risk_scale_mean")
-    print(json.dumps({k: m.get(k) for k in keys}))
+    print(json.dumps({k: m[k] for k in keys}))
     print(f"wrote {os.path.abspath(cfg.out_dir)} ({', '.join(m['files'])})")
     return m
 

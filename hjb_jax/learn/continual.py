@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from hjb_jax.learn.ipm import add_identity, spd_solver, trace
+from hjb_jax.learn.ipm import add_identity, cast_floats, spd_solver, trace
 from hjb_jax.learn.posterior import information_update
 from hjb_jax.learn.rules import SubsolutionSettings
 from hjb_jax.learn.subsolution import critic_qp_rows, midpoints, solve_critic_qp
@@ -288,7 +288,7 @@ def _actor_fit(model, mem_gram, mem_rhs0, mem_cross, stencil, w_v, tr_eval, task
 
 
 def _f64(tree):
-    return jax.tree.map(lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a, tree)
+    return cast_floats(tree, jnp.float64)
 
 
 def _settings(s) -> SubsolutionSettings:

@@ -21,12 +21,20 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.rows import as_rows
+
+
+def cast_floats(tree, dtype):
+    """``tree`` with every floating-point array cast to ``dtype`` (ints, bools and static leaves
+    kept): the float64 solves (``subsolution``, ``posterior``, ``continual``) cast their inputs
+    with it, inside their compiled program where they can (eagerly it dispatches once per leaf)."""
+    return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, tree)
 
 
 def spd_solver(H):

@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from hjb_jax.learn.ipm import cast_floats
 from hjb_jax.models.banded import BlockTridiag
 from hjb_jax.models.base import LinearHeads
 from hjb_jax.models.bspline import BSplineModel
@@ -321,14 +322,10 @@ def residual(model, tr, task):
     return transition_residual(model, tr, task.cost, task.discount)
 
 
-def _cast(tree, dtype):
-    return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, tree)
-
-
 @eqx.filter_jit
 def _fit_jit(model, tr, held, task, settings: tuple, radius: float):
-    post = _fit64(*_cast((model, tr, held, task), jnp.float64), PosteriorSettings(*settings), radius)
-    return _cast(post, jnp.float32)
+    post = _fit64(*cast_floats((model, tr, held, task), jnp.float64), PosteriorSettings(*settings), radius)
+    return cast_floats(post, jnp.float32)
 
 
 def _critic_information(model, tr, us, task, noise, contact_noise, s0):

@@ -13,12 +13,11 @@ residual is quadratic in the actor head).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from hjb_jax.learn.hjb import critic_advantage
-from hjb_jax.learn.ipm import add_identity, solve_qp, solve_qp_working_set, spd_solver, trace
+from hjb_jax.learn.ipm import add_identity, cast_floats, solve_qp, solve_qp_working_set, spd_solver, trace
 from hjb_jax.models.base import LinearHeads
 from hjb_jax.models.rows import DenseRows, combine, concat_rows
 
@@ -60,9 +59,7 @@ def critic_qp(model: LinearHeads, tr, task, reg: float, iters: int, n_positivity
     """
     out_dtype = model.critic_weights().dtype
     with jax.enable_x64(True):
-        f64 = lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a  # noqa: E731
-        model64, tr64 = jax.tree.map(f64, (model, tr))
-        task64 = jax.tree.map(f64, task)
+        model64, tr64, task64 = cast_floats((model, tr, task), jnp.float64)
         z, res, counts = _critic_qp64(model64, tr64, task64, reg, iters, n_positivity, max_contacts,
                                       model.qp_whiten, working_set, rounds, dual_start, tol)
     return z.astype(out_dtype), res, counts

@@ -52,7 +52,7 @@ class Episode(NamedTuple):
         alive: (T,) bool, step k was taken (the episode had not ended before it).
         deadlock: (T,) bool, the composer's deadlock rule fired at step k.
         risk_scale: (T,) the share of the risk tightening the composer kept at step k
-            (``ComposeInfo.risk_scale``: 1 at ``risk.kappa = 0`` and for controllers without it).
+            (``ComposeInfo.risk_scale``: 1 at ``risk.kappa = 0`` and for the oracle).
         status: () 0 timeout, 1 success, 2 collision.
         steps: () steps taken until termination (T on timeout).
     """
@@ -121,7 +121,7 @@ def _simulate(scene, controller, cars0, world_at, clearance_at, noise: Noise | N
         steps = jnp.where(running, k + 1, steps)
         rec = (new_state, cars_next, u, info.h, info.active, info.feasible, clear, running,
                jnp.asarray(info.deadlock, bool) & running,
-               jnp.asarray(getattr(info, "risk_scale", 1.0), jnp.float32))
+               jnp.asarray(info.risk_scale, jnp.float32))
         return (new_state, new_status, steps), rec
 
     init = (scene.start, jnp.int32(RUNNING), jnp.int32(0))
