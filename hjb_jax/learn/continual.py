@@ -297,6 +297,7 @@ def _settings(s) -> SubsolutionSettings:
 
 @eqx.filter_jit
 def _from_fit64(model, tr, task, s: tuple, capacity: int | None):
+    model, tr, task = _f64((model, tr, task))  # cast inside the compiled program (eagerly: one dispatch per leaf)
     s = _settings(s)
     A, b, _, J = critic_qp_rows(model, tr, task, s.n_positivity, s.max_contacts)
     N = tr.x.shape[0]
@@ -347,11 +348,12 @@ def memory_from_fit(model: LinearHeads, tr, task, s: SubsolutionSettings, capaci
     if s.midpoint:
         tr = midpoints(tr)
     with jax.enable_x64(True):
-        return _from_fit64(_f64(model), _f64(tr), _f64(task), astuple(s), None if capacity is None else int(capacity))
+        return _from_fit64(model, tr, task, astuple(s), None if capacity is None else int(capacity))
 
 
 @eqx.filter_jit
 def _merge64(mem: Memory, model, tr, task, s: tuple, capacity: int | None, working_set: int, tol: float):
+    model, tr, task = _f64((model, tr, task))
     s = _settings(s)
     N = tr.x.shape[0]
     lam = task.discount
@@ -451,7 +453,7 @@ def merge(memory: Memory, model: LinearHeads, new_tr, task, s: SubsolutionSettin
     dt = model.critic_weights().dtype
     with jax.enable_x64(True):
         ws = s.working_set if working_set is None else int(working_set)
-        m64, mem, info = _merge64(memory, _f64(model), _f64(new_tr), _f64(task), astuple(s),
+        m64, mem, info = _merge64(memory, model, new_tr, task, astuple(s),
                                   None if capacity is None else int(capacity), ws, float(tol))
         heads = (m64.critic_weights().astype(dt), m64.actor_weights().astype(dt))
     return model.with_heads(*heads), mem, info
@@ -459,6 +461,7 @@ def merge(memory: Memory, model: LinearHeads, new_tr, task, s: SubsolutionSettin
 
 @eqx.filter_jit
 def _information64(mem, model, tr, task, noise, contact_noise, s0):
+    model, tr, task = _f64((model, tr, task))
     J = model.critic_rows(tr.x)
     H = combine(model.critic_directional_rows(tr.x, tr.xdot), J, 1.0, -task.discount)
     info = mem.information
@@ -498,7 +501,7 @@ def add_information(memory: Memory, model: LinearHeads, tr, task, noise: Float[A
     if memory.midpoint:
         tr = midpoints(tr)
     with jax.enable_x64(True):
-        return _information64(memory, _f64(model), _f64(tr), _f64(task), jnp.asarray(noise, jnp.float64),
+        return _information64(memory, model, tr, task, jnp.asarray(noise, jnp.float64),
                               jnp.asarray(contact_noise, jnp.float64),
                               jnp.asarray(1.0 if s0 is None else s0, jnp.float64))
 
