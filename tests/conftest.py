@@ -21,8 +21,9 @@ os.environ.pop("HJB_JAX_CACHE", None)
 # fast-math either way). Measured 2026-12-24 (-n 2): the full suite took 12 min 15 s with it
 # against 14 min 4 s without (the same tree less 4 tests); the run-time-heavy tests (the tiny
 # robot runs) lose a little, the compile-bound ones gain. Level 0 is no faster (2026-12-25: 899 s
-# against 887 s for the whole suite) and five reference tests then get NaN gradients from the
-# fused semi-analytic reference (eager and level 1 give finite ones). Subprocesses inherit it; a user's own
+# against 887 s for the whole suite) and five tests of test_reference fail under it: two get NaN
+# gradients of the jitted semi-analytic reference (eager and level 1 give finite ones), three a
+# lower agreement with the closed form. Subprocesses inherit it; a user's own
 # XLA_FLAGS win. Read when the backend starts, so it must be set before any test computes.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true")
 

@@ -287,17 +287,14 @@ def _actor_fit(model, mem_gram, mem_rhs0, mem_cross, stencil, w_v, tr_eval, task
 # --- entry points ------------------------------------------------------------------------------
 
 
-def _f64(tree):
-    return cast_floats(tree, jnp.float64)
-
-
 def _settings(s) -> SubsolutionSettings:
     return SubsolutionSettings(*s) if isinstance(s, tuple) else s
 
 
 @eqx.filter_jit
 def _from_fit64(model, tr, task, s: tuple, capacity: int | None):
-    model, tr, task = _f64((model, tr, task))  # cast inside the compiled program (eagerly: one dispatch per leaf)
+    # cast inside the compiled program (eagerly: one dispatch per leaf)
+    model, tr, task = cast_floats((model, tr, task), jnp.float64)
     s = _settings(s)
     A, b, _, J = critic_qp_rows(model, tr, task, s.n_positivity, s.max_contacts)
     N = tr.x.shape[0]
@@ -353,7 +350,7 @@ def memory_from_fit(model: LinearHeads, tr, task, s: SubsolutionSettings, capaci
 
 @eqx.filter_jit
 def _merge64(mem: Memory, model, tr, task, s: tuple, capacity: int | None, working_set: int, tol: float):
-    model, tr, task = _f64((model, tr, task))
+    model, tr, task = cast_floats((model, tr, task), jnp.float64)
     s = _settings(s)
     N = tr.x.shape[0]
     lam = task.discount
@@ -461,7 +458,7 @@ def merge(memory: Memory, model: LinearHeads, new_tr, task, s: SubsolutionSettin
 
 @eqx.filter_jit
 def _information64(mem, model, tr, task, noise, contact_noise, s0):
-    model, tr, task = _f64((model, tr, task))
+    model, tr, task = cast_floats((model, tr, task), jnp.float64)
     J = model.critic_rows(tr.x)
     H = combine(model.critic_directional_rows(tr.x, tr.xdot), J, 1.0, -task.discount)
     info = mem.information
