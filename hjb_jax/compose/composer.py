@@ -600,7 +600,7 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     tightening (``rhs`` and ``h`` themselves at ``kappa = 0``)."""
     robot = composer.robot
     m = int(robot.input_dim)
-    parts = []
+    parts, extra = [], []
     for grp in composer.groups:
         prim = grp.primitive
         vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
@@ -625,6 +625,19 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
                       jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok,
                       jnp.where(active, b0, 1.0), jnp.where(active, h0, 0.0)))
+        if _two_branches(grp):  # V = min(W, W o S): the other branch's row too, near the ridge
+            _, _, Vo, uo = prim.model.branches(x)
+            a_o, b_o, h_o = cbf_row(Vo, uo, prim, grp.c, composer.p, grp.V_min, composer.v_floor, composer.sign)
+            a_o = from_element_frame(robot, a_o, grp.heading)
+            ok_o = jnp.isfinite(b_o)
+            for k in range(m):
+                ok_o = ok_o & jnp.isfinite(a_o[:, k])
+            # every state: far from the ridge the other branch's h is large and its row loose (measured on
+            # the unicycle crossing: keeping it only within 0.3 of V gave the same episodes)
+            act_o = active & ok_o
+            extra.append((jnp.where(act_o, Vo, 0.0), jnp.where(act_o, h_o, 0.0), act_o,
+                          jnp.where(act_o[:, None], a_o, 0.0), jnp.where(act_o, b_o, 1.0), in_domain & ~ok_o,
+                          jnp.where(act_o, b_o, 1.0), jnp.where(act_o, h_o, 0.0)))
     if not parts:
         J = composer.n_obstacles
         z = jnp.zeros(J, jnp.float32)
@@ -635,8 +648,22 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     if not np.array_equal(order, np.arange(order.size)):  # back to element_positions order
         inv = np.argsort(order)
         out = [o[inv] for o in out]
+    if extra:  # after the J rows of element_positions, in _extra_index order
+        out = [jnp.concatenate([o, *cols]) for o, cols in zip(out, zip(*extra))]
     V, h, active, G, rhs, lost, rhs0, h0 = out
     return V, h, active, G, rhs, jnp.any(lost), rhs0, h0
+
+
+def _two_branches(grp) -> bool:
+    """The group's primitive is ``V = min(W, W o S)`` (``ReversalModel``; speed families excluded)."""
+    from hjb_jax.models.reversal import ReversalModel
+
+    return grp.speed is None and isinstance(grp.primitive.model, ReversalModel)
+
+
+def _extra_index(composer: Composer) -> tuple[int, ...]:
+    """The obstacle index of each row after the first ``J`` (:func:`_group_rows`)."""
+    return tuple(i for grp in composer.groups if _two_branches(grp) for i in grp.index)
 
 
 def _pull_back_state(x: Float[Array, " n"], radius) -> Float[Array, " n"]:
@@ -691,6 +718,7 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
         finite = finite & jnp.isfinite(u_goal[k])
     u_goal = jnp.where(finite, u_goal, 0.0)
     V_all, h_all, act_all, G, rhs, lost, rhs0, h0 = _group_rows(composer, agent_state, pos, u_goal)
+    J, ext = composer.n_obstacles, _extra_index(composer)
     if composer.scaled:  # w = L^T u: |w - w_g|^2 = (u - u_g)^T R (u - u_g), G u = (G L^{-T}) w
         w_goal, Gw = _mat_vec(composer.scale, u_goal), _mat_vec(composer.unscale.T, G)
     else:
@@ -708,8 +736,10 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
             r = robot.position(agent_state)[None] - pos
             r = r / jnp.maximum(jnp.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2), 1e-12)[:, None]
             away = _mat_vec(composer.scale, r) if composer.scaled else r
-        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, jnp.asarray(composer.moving, bool), composer.u_max,
-                                   away=away)
+            if ext:
+                away = jnp.concatenate([away, away[np.asarray(ext)]])
+        moving = jnp.asarray(tuple(composer.moving) + tuple(composer.moving[i] for i in ext), bool)
+        sol, stuck = _tangent_goal(sol, w_goal, Gw, rhs, act_all, moving, composer.u_max, away=away)
     if composer.scaled:
         sol = sol._replace(u=_mat_vec(composer.unscale, sol.u))
     # Issue 8: non-finite input never gives NaN, and the step says so. A non-finite agent,
@@ -717,7 +747,7 @@ def compose_step(composer: Composer, agent_state: Float[ArrayLike, " n"],
     # disc, leaves rows out of the QP (and a non-finite u_g is read as 0): ``feasible`` is
     # then False. With a NaN agent position every row is out and u = 0.
     inputs_ok = jnp.all(jnp.isfinite(agent_state)) & jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(gp))
-    info = ComposeInfo(V=V_all, h=h_all, active=act_all, G=G, rhs=rhs, u_goal=u_goal,
+    info = ComposeInfo(V=V_all[:J], h=h_all[:J], active=act_all[:J], G=G[:J], rhs=rhs[:J], u_goal=u_goal,
                        feasible=sol.feasible & inputs_ok & ~lost, violation=sol.violation, deadlock=stuck,
                        risk_scale=risk_scale)
     return sol.u, info

@@ -298,7 +298,7 @@ def build_rule(cfg: TrainConfig) -> UpdateRule:
     # Only the distillation rule holds the seed (its MLP fit's batches) and a basis (its teacher): the
     # others are the same rule for every seed, so a seed sweep in one process compiles its training
     # program once.
-    key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs,
+    key = (t.rule, astuple(t.subsolution), astuple(t.distill), astuple(t.first_order), t.epochs, _reversal(cfg),
            (cfg.seed, repr(m), repr(cfg.element), repr(cfg.robot), cfg.env.domain_radius, cfg.env.speed_max)
            if t.rule == "distill" else None)
     if key not in _RULES:
@@ -308,7 +308,25 @@ def build_rule(cfg: TrainConfig) -> UpdateRule:
     return _RULES[key]
 
 
+def _reversal(cfg: TrainConfig) -> tuple[int, int] | None:
+    """``(angle, speed)`` of the robot's reversal when ``model.reversal`` is on, else None."""
+    return build_robot(cfg).reversal if cfg.model.reversal else None
+
+
 def _new_rule(cfg: TrainConfig) -> UpdateRule:
+    rule = _plain_rule(cfg)
+    rev = _reversal(cfg)
+    if rev is None:
+        return rule
+    from functools import partial
+
+    from hjb_jax.learn.rules import folded
+    from hjb_jax.models.reversal import fold_transitions
+
+    return folded(rule, partial(fold_transitions, angle=rev[0], speed=rev[1]))
+
+
+def _plain_rule(cfg: TrainConfig) -> UpdateRule:
     t = cfg.trainer
     if t.rule == "maximal_subsolution":
         return maximal_subsolution(t.subsolution)

@@ -94,6 +94,10 @@ class ModelConfig:
     degree: int = 3  # bspline: 3 (cubic, 4^d weights per point) or 2 (quadratic, 3^d: the 3-D and 4-D default)
     heading_spacing: float = 0.8  # bspline: node spacing of a periodic axis (the unicycle's heading, rad)
     speed_spacing: float = 0.5  # bspline: node spacing of a relative-velocity axis (m/s)
+    # A robot that drives either way (Robot.reversal: the unicycle): learn the forward branch W from
+    # folded transitions and keep V = min(W(x), W(x with the heading turned by pi)), so the ridge where
+    # forward and reverse tie stays sharp (hjb_jax.models.reversal). Any model type.
+    reversal: bool = False
     base_margin: float = 1.0  # GP base points cover domain_radius + base_margin
     lengthscale: float = 0.75
     jitter: float = 1e-2  # GP Gram-matrix jitter s2: keeps (K + s2 I)^{-1} small enough for float32

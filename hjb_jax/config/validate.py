@@ -82,6 +82,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"model.degree must be 2 or 3 (got {m.degree!r})")
     check_positive("model.heading_spacing", m.heading_spacing)
     check_positive("model.speed_spacing", m.speed_spacing)
+    if m.reversal:
+        _check_reversal(cfg, robot)
     check_positive("env.speed_max", ev.speed_max)
     if ev.start not in ("uniform", "uncertainty"):
         raise ConfigError(f"env.start must be uniform or uncertainty (got {ev.start!r})")
@@ -164,6 +166,22 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if cfg.reference not in ("auto", "grid", "none"):
         raise ConfigError(f"reference must be auto, grid or none (got {cfg.reference!r})")
     return cfg
+
+
+def _check_reversal(cfg: TrainConfig, robot) -> None:
+    """``model.reversal=true`` needs a robot that drives either way and a rule that reads transitions."""
+    why = None
+    if robot.reversal is None:
+        why = (f"a robot that drives either way with the same cost (Robot.reversal; the unicycle has it, "
+               f"robot={cfg.robot.name} does not)")
+    elif cfg.trainer.rule in ("ppo", "sb3_ppo"):
+        why = f"an HJB update rule that reads transitions (got trainer.rule={cfg.trainer.rule})"
+    elif cfg.env.start != "uniform":
+        why = f"env.start=uniform (got {cfg.env.start}: the guided rounds read the unfolded transitions)"
+    elif cfg.trainer.keep_memory or cfg.resume_from is not None:
+        why = "a run without trainer.keep_memory or resume_from (the continual memory reads unfolded transitions)"
+    if why is not None:
+        raise ConfigError(f"model.reversal=true needs {why}")
 
 
 def _check_guided(cfg: TrainConfig, robot) -> None:

@@ -82,8 +82,13 @@ class Robot(eqx.Module):
         state_dim: ``n``, the dimension of the (relative and world) state.
         input_dim: ``m``, the dimension of the input.
         periodic: ``n`` flags, True for an angle on ``S^1`` (wrapped to ``[-pi, pi)``).
+        reversal: ``(angle_index, speed_index)`` for a robot that drives either way with the same
+            cost: turning state coordinate ``angle_index`` by pi and negating input ``speed_index``
+            leaves ``f``, ``g u`` and the cost unchanged (``hjb_jax.models.reversal``; the
+            unicycle's ``(2, 0)``), or None.
     """
 
+    reversal: ClassVar[tuple[int, int] | None] = None
     name: eqx.AbstractVar[str]
     state_dim: eqx.AbstractVar[int]
     input_dim: eqx.AbstractVar[int]
@@ -242,6 +247,7 @@ class Unicycle(Robot):
     state_dim: ClassVar[int] = 3
     input_dim: ClassVar[int] = 2
     periodic: ClassVar[tuple[bool, ...]] = (False, False, True)
+    reversal: ClassVar[tuple[int, int] | None] = (2, 0)  # (p, theta + pi) at -v moves as (p, theta) at v
     r_omega: Float[Array, ""]
 
     def __init__(self, r_omega: Float[ArrayLike, ""] = 0.1):

@@ -48,6 +48,16 @@ class UpdateRule(NamedTuple):
     update: Callable
 
 
+def folded(rule: UpdateRule, fold: Callable) -> UpdateRule:
+    """``rule`` reading ``fold(batch)`` instead of each batch (``hjb_jax.models.reversal.fold_transitions``:
+    every transition of a reversing robot made a forward one, so the rule learns the forward branch)."""
+
+    def update(model, state, batch, task, epoch):
+        return rule.update(model, state, fold(batch), task, epoch)
+
+    return UpdateRule(init=rule.init, update=update)
+
+
 @dataclass
 class SubsolutionSettings:
     """The maximal-subsolution QP (``trainer.subsolution``).

@@ -167,6 +167,7 @@ def _bspline_node_lines(model, radius: float):
     inverted by interpolation on a fine sample."""
     from hjb_jax.models.bspline import BSplineModel
 
+    model = getattr(model, "forward", model)  # a ReversalModel's forward branch
     if not isinstance(model, BSplineModel):
         return None
     lo, h, shape = np.asarray(model.lo, float), np.asarray(model.spacing, float), tuple(model.shape)

@@ -31,6 +31,7 @@ from hjb_jax.models.bspline import BSplineModel, Warp
 from hjb_jax.models.gp import GPModel
 from hjb_jax.models.mlp import MLPModel
 from hjb_jax.models.ppo import PPOModel
+from hjb_jax.models.reversal import ReversalModel
 from hjb_jax.storage import array_leaves, fill_leaves, read_arrays, write_arrays, write_json
 
 FORMAT_VERSION = 1
@@ -127,6 +128,9 @@ def model_spec(model) -> dict[str, Any]:
                 "shape": list(model.shape), "smoothness": float(model.smoothness), "m": int(model.w_u.shape[1]),
                 "warp": None if model.warp is None else model.warp.to_dict(),
                 "period": list(model.period), "tie": float(model.tie), "degree": int(model.degree)}
+    if isinstance(model, ReversalModel):
+        return {"type": "reversal", "forward": model_spec(model.forward), "angle": int(model.angle),
+                "speed": int(model.speed)}
     if isinstance(model, PPOModel):
         return {"type": "ppo", "policy_sizes": model.policy_sizes, "value_sizes": model.value_sizes,
                 "activation": model.activation, "squash": model.squash}
@@ -146,9 +150,12 @@ def _skeleton(spec: dict[str, Any]):
         return BSplineModel(spec["lo"], spec["spacing"], spec["shape"], m=spec["m"], smoothness=spec["smoothness"],
                             warp=None if warp is None else Warp(**warp), period=spec.get("period"),
                             tie=spec.get("tie", 1e4), degree=spec.get("degree", 3))
+    if spec["type"] == "reversal":
+        return ReversalModel(_skeleton(spec["forward"]), int(spec["angle"]), int(spec["speed"]))
     if spec["type"] == "ppo":
         return PPOModel.skeleton(spec["policy_sizes"], spec["value_sizes"], spec["activation"], spec["squash"])
-    raise ValueError(f"primitive.json: model.type must be 'gp', 'bspline', 'mlp' or 'ppo' (got {spec['type']!r})")
+    raise ValueError(f"primitive.json: model.type must be 'gp', 'bspline', 'mlp', 'ppo' or 'reversal' "
+                     f"(got {spec['type']!r})")
 
 
 def save_primitive(directory, prim: Primitive, config: dict | None = None,

@@ -23,6 +23,7 @@ from hjb_jax.element.cost import Cost
 from hjb_jax.learn.diagnostics import hjb_residual
 from hjb_jax.learn.train import TrainingDiverged, init_state, resolve_batch_method, stack, train, unstack
 from hjb_jax.models.bspline import BSplineModel
+from hjb_jax.models.reversal import ReversalModel
 from hjb_jax.primitive.core import Primitive, save_primitive
 from hjb_jax.reference.choice import Reference
 from hjb_jax.reference.exact import metrics as reference_metrics
@@ -401,6 +402,9 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     from hjb_jax.runs.continual import drop_memory, save_memory
 
     jax.block_until_ready(model)
+    rev = built.env.robot.reversal if cfg.model.reversal else None
+    if rev is not None and not isinstance(model, ReversalModel):  # V = min(W, W o S) of the forward branch
+        model = ReversalModel(model, *rev)
     prim = make_primitive(built, model)
     post_info, held = {}, None
     if skip_posterior is None:
@@ -425,9 +429,10 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
                     "compile_seconds": float(hist.get("compile_seconds", float("nan"))),
                     "final_loss": float(hist["loss"][-1]), "model": cfg.model.type,
                     "trainer": cfg.trainer.name})
-    if isinstance(model, BSplineModel):  # the grid the fit used (config.build.knot_spacing: the budget rule)
-        metrics.update({"knot_spacing": float(np.ravel(np.asarray(model.spacing))[0]),
-                        "critic_weights": int(model.n_basis)})
+    fwd = model.forward if isinstance(model, ReversalModel) else model
+    if isinstance(fwd, BSplineModel):  # the grid the fit used (config.build.knot_spacing: the budget rule)
+        metrics.update({"knot_spacing": float(np.ravel(np.asarray(fwd.spacing))[0]),
+                        "critic_weights": int(fwd.n_basis)})
     for k in ("qp_converged", "qp_gap", "qp_dual", "qp_primal", "qp_iterations", "qp_rounds", "thin_basis",
               "touched_basis"):
         if k in hist:
