@@ -205,3 +205,24 @@ def test_composer_keeps_both_branch_rows_of_a_reversal_primitive():
         np.testing.assert_allclose(np.asarray(V_all), [V[0], Vo[0]], rtol=1e-6)
         np.testing.assert_allclose(np.asarray(G[1]), np.asarray(rows[1][0])[0], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(float(rhs[1]), float(np.asarray(rows[1][1])[0]), rtol=1e-5, atol=1e-6)
+
+
+def test_tiny_unicycle_run_with_the_reversal(tmp_path):
+    """hjb-train robot=unicycle model.reversal=true end to end, CI-sized (25k transitions, the coarse
+    grid of test_robot_learning's tiny run, whose plain model measured 0.217 / 0.597 there: worse
+    than the heading-blind 0.088). Measured with the reversal: V rel. RMSE 0.083, cosine 0.850;
+    the bars are 0.12 and 0.78. The primitive reloads as the same min of two branches."""
+    from hjb_jax import load_primitive
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.runs.pipeline import run
+
+    cfg, d = train_config(["robot=unicycle", "progress=false", "figures=false", "trainer.n_envs=500",
+                           "model.knot_spacing=0.7", "model.heading_spacing=0.8", "trainer.posterior.enabled=false",
+                           "trainer.row_residual.enabled=false", "model.reversal=true"])
+    m = run(cfg, tmp_path, resolved=d)
+    assert m["reference"] == "grid_nd" and m["qp_converged"] == 1.0
+    assert m["value_rel_rmse"] <= 0.12 and m["policy_cosine"] >= 0.78, m  # the plain model: 0.217 / 0.597
+    prim = load_primitive(tmp_path)
+    assert isinstance(prim.model, ReversalModel) and prim.model.d == 3
+    x = jnp.asarray([[2.0, 0.5, 0.3], [-3.0, 1.0, 3.1], [0.0, -2.5, -3.1]])
+    np.testing.assert_allclose(np.asarray(prim.value(x)), np.asarray(prim.value(reverse_state(x, 2))), atol=1e-5)

@@ -595,9 +595,11 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
     its stacked relative states), returned in ``element_positions`` order. ``u_goal``: the goal
     input in the robot's input (read by ``risk_mode=chance`` only).
 
-    Returns ``V, h, active, G, rhs, lost, rhs0, h0``: (J,), (J,), (J,) bool, (J, m), (J,), () bool,
-    (J,), (J,); ``rhs0`` and ``h0``: the right-hand sides and safety values without the risk
-    tightening (``rhs`` and ``h`` themselves at ``kappa = 0``)."""
+    Returns ``V, h, active, G, rhs, lost, rhs0, h0``: (K,), (K,), (K,) bool, (K, m), (K,), () bool,
+    (K,), (K,); ``rhs0`` and ``h0``: the right-hand sides and safety values without the risk
+    tightening (``rhs`` and ``h`` themselves at ``kappa = 0``). ``K = J + E``: the first ``J``
+    rows are the obstacles', then one row for the other branch of each obstacle whose primitive is
+    ``V = min(W, W o S)`` (``hjb_jax.models.reversal``; :func:`_extra_index` names their obstacles)."""
     robot = composer.robot
     m = int(robot.input_dim)
     parts, extra = [], []

@@ -77,6 +77,11 @@ class ReversalModel(ValueModel):
     angle: int = eqx.field(static=True)
     speed: int = eqx.field(static=True)
 
+    @property
+    def d(self) -> int:
+        """The state dimension (the forward branch's)."""
+        return self.forward.d
+
     def _both(self, x: Float[Array, "N n"]):
         n = x.shape[0]
         V, u = self.forward.value_policy(jnp.concatenate([x, reverse_state(x, self.angle)]))

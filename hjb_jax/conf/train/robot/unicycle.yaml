@@ -10,6 +10,11 @@
 # margin 1.2: 0.049; 16 heading nodes, 200k transitions: 0.039; with midpoint rows 0.035, policy
 # cosine 0.875, 70 s wall (headings on the axes; half a step off them, the evaluation since
 # 2026-12-17: 0.034 / 0.898, 74 s). A command-line model=... wins.
+# model.reversal=true (V = min(W(x), W(x turned by pi)), W learned from folded transitions: docs/robots.md)
+# measured 2026-12-25, static seeds 0 / 1: 0.041 / 0.905 and 0.037 / 0.903 against 0.036 / 0.887 and
+# 0.030 / 0.901 without; car seeds 0-2: cosine 0.88-0.89 against 0.84-0.85, V 0.043-0.076 against
+# 0.060-0.074; at 100k transitions 0.039 / 0.897 against 0.078 / 0.839; the street crossing no safer
+# (collisions 0.11 / 0.14 / 0.32 against 0.06 / 0.20 / 0.22). Not the default: V is no better.
 defaults:
   - override /model: bspline
 
