@@ -627,15 +627,15 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
                       jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok,
                       jnp.where(active, b0, 1.0), jnp.where(active, h0, 0.0)))
-        if _two_branches(grp):  # V = min(W, W o S): the other branch's row too, near the ridge
+        if _two_branches(grp):  # V = min(W, W o S): the other branch's row too (untightened, uncorrected)
             _, _, Vo, uo = prim.model.branches(x)
             a_o, b_o, h_o = cbf_row(Vo, uo, prim, grp.c, composer.p, grp.V_min, composer.v_floor, composer.sign)
             a_o = from_element_frame(robot, a_o, grp.heading)
             ok_o = jnp.isfinite(b_o)
             for k in range(m):
                 ok_o = ok_o & jnp.isfinite(a_o[:, k])
-            # every state: far from the ridge the other branch's h is large and its row loose (measured on
-            # the unicycle crossing: keeping it only within 0.3 of V gave the same episodes)
+            # at every state: far from the ridge the other branch's h is large and its row loose (unicycle
+            # crossing, 100 episodes: keeping it only within 0.3 of V gave success 0.88 against 0.89)
             act_o = active & ok_o
             extra.append((jnp.where(act_o, Vo, 0.0), jnp.where(act_o, h_o, 0.0), act_o,
                           jnp.where(act_o[:, None], a_o, 0.0), jnp.where(act_o, b_o, 1.0), in_domain & ~ok_o,
