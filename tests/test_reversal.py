@@ -121,6 +121,10 @@ def test_reversal_primitive_round_trips(tmp_path):
     x = jnp.asarray([[2.0, 0.5, 0.3], [-3.0, 1.0, 3.1], [0.0, -2.5, -3.1]])
     assert np.allclose(np.asarray(back.value(x)), np.asarray(prim.value(x)), atol=1e-6)
     assert np.allclose(np.asarray(back.policy(x)), np.asarray(prim.policy(x)), atol=1e-6)
+    from hjb_jax.primitive.library import scan
+
+    entries, _ = scan(tmp_path)
+    assert [e["model"] for e in entries] == ["bspline+reversal"]  # hjb-library list names both
 
 
 @pytest.mark.parametrize("over, msg", [

@@ -27,6 +27,13 @@ class LibraryError(ValueError):
     """A library directory or a primitive name is not usable; the message says why."""
 
 
+def _model_summary(spec: dict) -> str:
+    """The model's type, with the forward branch's for a reversal model (``bspline+reversal``)."""
+    if spec.get("type") == "reversal" and isinstance(spec.get("forward"), dict):
+        return f"{spec['forward'].get('type')}+reversal"
+    return spec["type"]
+
+
 def _shape_summary(s: dict) -> str:
     kind = s.get("kind", "?")
     if kind == "rectangle":
@@ -48,7 +55,7 @@ def _entry(root: Path, meta_path: Path) -> dict[str, Any]:
         "kind": meta.get("kind", "element"),
         "shape": _shape_summary(meta["shape"]),
         "velocity": meta["velocity"],
-        "model": meta["model"]["type"],
+        "model": _model_summary(meta["model"]),
         "q": meta["cost"]["q"],
         "discount": meta["discount"],
         "domain_radius": meta["domain_radius"],
