@@ -185,30 +185,39 @@ def test_composer_keeps_both_branch_rows_of_a_reversal_primitive():
                          controls=full[np.asarray(full[:, 0]) >= -1e-6])
     obs = eqx.tree_at(lambda p: p.model, obs, ReversalModel(obs.model, 2, 0))
     assert isinstance(obs.model.forward, GridModel)
-    comp = Cm.make_composer([Cm.ElementSpec(goal, position=(3.0, 5.0), role="goal"),
-                             Cm.ElementSpec(obs, position=(3.0, 0.0))], V_min=0.8, domain_margin=0.3)
+    from hjb_jax.qcqp import exact as qcqp
+
     step = jax.jit(Cm.compose_step)
     pos = jnp.asarray([[3.0, 0.0]])
-    # side-on to the disc below it, the goal beyond it: forward and reverse nearly tie
-    for dx, th in [(0.0, 0.05), (0.3, -0.1), (-0.4, 0.15), (0.6, 3.1), (-0.2, -3.0)]:
+    w = np.sqrt([1.0, 0.1])  # R^(1/2): the composer solves in w = R^(1/2) u
+    # below the disc, side-on to it, the goal beyond it: forward and reverse nearly tie. V_min just below
+    # V makes both rows tight; measured, the smaller branch's row alone leaves the other violated by
+    # 0.18 to 0.30 at these states
+    for dx, th in [(-0.6, -0.2), (0.6, 0.2), (0.6, -2.9)]:
         s = jnp.asarray([3.0 + dx, -1.9, th], jnp.float32)
-        u, info = step(comp, s, pos)
-        assert info.V.shape == (1,) and info.G.shape == (1, 2) and bool(info.feasible)
         x = rob.relative_state(s, pos[0], 0.0, jnp.zeros(2))[None]
         V, ua, Vo, uo = (np.asarray(a) for a in obs.model.branches(x))
         assert 0 <= Vo[0] - V[0] < 0.3  # near the ridge
+        v_min = float(V[0]) - 0.05
+        comp = Cm.make_composer([Cm.ElementSpec(goal, position=(3.0, 5.0), role="goal"),
+                                 Cm.ElementSpec(obs, position=(3.0, 0.0))], V_min=v_min, domain_margin=0.3)
+        u, info = step(comp, s, pos)
+        assert info.V.shape == (1,) and info.G.shape == (1, 2) and bool(info.feasible)
         np.testing.assert_allclose(np.asarray(info.V), V, rtol=1e-6)
-        rows = [Cm.cbf_row(jnp.asarray(v), jnp.asarray(w), obs, jnp.ones(1), 1.0, 0.8)[:2]
-                for v, w in ((V, ua), (Vo, uo))]
-        uu = np.asarray(u, float)
-        for a, b in rows:
-            assert float(np.asarray(a)[0] @ uu) <= float(np.asarray(b)[0]) + 1e-5
-        # the QP reads J + 1 rows: the obstacle's smaller branch, then its other branch
+        # the QP reads J + 1 rows: the obstacle's smaller branch, then its other branch (Eq. (11) of each)
         V_all, _, act, G, rhs, *_ = Cm._group_rows(comp, s, pos)
-        assert V_all.shape == (2,) and bool(act[1])
+        assert V_all.shape == (2,) and bool(act[0]) and bool(act[1])
         np.testing.assert_allclose(np.asarray(V_all), [V[0], Vo[0]], rtol=1e-6)
-        np.testing.assert_allclose(np.asarray(G[1]), np.asarray(rows[1][0])[0], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(float(rhs[1]), float(np.asarray(rows[1][1])[0]), rtol=1e-5, atol=1e-6)
+        for k, (v, uk) in enumerate(((V, ua), (Vo, uo))):
+            a, b, _ = Cm.cbf_row(jnp.asarray(v), jnp.asarray(uk), obs, jnp.ones(1), 1.0, v_min)
+            np.testing.assert_allclose(np.asarray(G[k]), np.asarray(a)[0], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(float(rhs[k]), float(np.asarray(b)[0]), rtol=1e-5, atol=1e-6)
+        G, rhs, uu = np.asarray(G, float), np.asarray(rhs, float), np.asarray(u, float)
+        assert np.all(G @ uu <= rhs + 1e-5)  # both rows hold
+        alone = qcqp.solve(jnp.asarray(np.asarray(info.u_goal) * w), jnp.asarray(G[:1] / w), jnp.asarray(rhs[:1]), 1.0)
+        u1 = np.asarray(alone.u, float) / w
+        assert G[1] @ u1 - rhs[1] > 0.1  # the smaller branch's row alone breaks the other one
+        assert abs(G[1] @ uu - rhs[1]) < 1e-4  # which binds in the composer's answer
 
 
 def test_tiny_unicycle_run_with_the_reversal(tmp_path):

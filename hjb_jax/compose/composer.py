@@ -607,7 +607,13 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         prim = grp.primitive
         vel = jnp.zeros((len(grp.index), 2), jnp.float32) if grp.velocity is None else grp.velocity
         x = relative_states(robot, agent_state, _take_rows(pos, grp.index), grp.heading, vel)  # (n, d)
-        V, us = prim.value_policy(x, grp.speed) if grp.speed is not None else prim.model.value_policy(x)
+        two = _two_branches(grp)
+        if grp.speed is not None:
+            V, us = prim.value_policy(x, grp.speed)
+        elif two:  # V = min(W, W o S): both branches from one evaluation of W
+            V, us, Vo, uo = prim.model.branches(x)
+        else:
+            V, us = prim.model.value_policy(x)
         if composer.risk_kappa > 0:
             u_nom = jax.vmap(robot.input_to_element_frame, in_axes=(None, 0))(u_goal, grp.heading)
             a_loc, b, h, b0, h0 = _risk_rows(composer, prim, x, V, us, grp.c, grp.V_min, u_nom)
@@ -618,28 +624,14 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         if composer.row_residual:
             corr = prim.row_correction(x, grp.speed) if grp.speed is not None else prim.row_correction(x)
             b, b0 = b + corr, b0 + corr
-        a = from_element_frame(robot, a_loc, grp.heading)
-        ok = jnp.isfinite(b)
-        for k in range(m):
-            ok = ok & jnp.isfinite(a[:, k])
         in_domain = jnp.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) <= prim.domain_radius - composer.domain_margin
-        active = in_domain & ok
-        parts.append((jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active,
-                      jnp.where(active[:, None], a, 0.0), jnp.where(active, b, 1.0), in_domain & ~ok,
-                      jnp.where(active, b0, 1.0), jnp.where(active, h0, 0.0)))
-        if _two_branches(grp):  # V = min(W, W o S): the other branch's row too (untightened, uncorrected)
-            _, _, Vo, uo = prim.model.branches(x)
+        rows = _masked_rows(V, h, from_element_frame(robot, a_loc, grp.heading), b, b0, h0, in_domain)
+        parts.append(rows)
+        if two:  # the other branch's row too (untightened, uncorrected), wherever the obstacle's row is active:
+            # far from the ridge its h is large and the row loose (unicycle crossing, 100 episodes: keeping it
+            # only within 0.3 of V gave success 0.88 against 0.89)
             a_o, b_o, h_o = cbf_row(Vo, uo, prim, grp.c, composer.p, grp.V_min, composer.v_floor, composer.sign)
-            a_o = from_element_frame(robot, a_o, grp.heading)
-            ok_o = jnp.isfinite(b_o)
-            for k in range(m):
-                ok_o = ok_o & jnp.isfinite(a_o[:, k])
-            # at every state: far from the ridge the other branch's h is large and its row loose (unicycle
-            # crossing, 100 episodes: keeping it only within 0.3 of V gave success 0.88 against 0.89)
-            act_o = active & ok_o
-            extra.append((jnp.where(act_o, Vo, 0.0), jnp.where(act_o, h_o, 0.0), act_o,
-                          jnp.where(act_o[:, None], a_o, 0.0), jnp.where(act_o, b_o, 1.0), in_domain & ~ok_o,
-                          jnp.where(act_o, b_o, 1.0), jnp.where(act_o, h_o, 0.0)))
+            extra.append(_masked_rows(Vo, h_o, from_element_frame(robot, a_o, grp.heading), b_o, b_o, h_o, rows[2]))
     if not parts:
         J = composer.n_obstacles
         z = jnp.zeros(J, jnp.float32)
@@ -654,6 +646,18 @@ def _group_rows(composer: Composer, agent_state, pos, u_goal=None):
         out = [jnp.concatenate([o, *cols]) for o, cols in zip(out, zip(*extra))]
     V, h, active, G, rhs, lost, rhs0, h0 = out
     return V, h, active, G, rhs, jnp.any(lost), rhs0, h0
+
+
+def _masked_rows(V, h, a, b, b0, h0, allowed):
+    """One group's Eq. (11) rows as the QP reads them: ``(V, h, active, a, b, lost, b0, h0)``, each (n,)
+    or (n, m). A row is active where ``allowed`` and finite; an inactive row is ``0 . u <= 1``, and
+    ``lost`` flags the allowed rows left out for a non-finite model output."""
+    ok = jnp.isfinite(b)
+    for k in range(a.shape[1]):
+        ok = ok & jnp.isfinite(a[:, k])
+    active = allowed & ok
+    return (jnp.where(active, V, 0.0), jnp.where(active, h, 0.0), active, jnp.where(active[:, None], a, 0.0),
+            jnp.where(active, b, 1.0), allowed & ~ok, jnp.where(active, b0, 1.0), jnp.where(active, h0, 0.0))
 
 
 def _two_branches(grp) -> bool:

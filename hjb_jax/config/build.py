@@ -43,6 +43,8 @@ class Built(NamedTuple):
         u_max: the deployment input bound.
         role: ``goal`` | ``obstacle`` | ``element`` (library metadata).
         eval_radius: radius of the evaluation disc.
+        reversal: ``(angle, speed)`` when ``model.reversal`` is on (the rule reads folded transitions
+            and the trained model becomes a ``ReversalModel``), else None.
     """
 
     shape: geometry.Shape
@@ -54,6 +56,7 @@ class Built(NamedTuple):
     u_max: float
     role: str
     eval_radius: float
+    reversal: tuple[int, int] | None = None
 
 
 def build(cfg: TrainConfig) -> Built:
@@ -67,7 +70,7 @@ def build(cfg: TrainConfig) -> Built:
                                                                   speed_max=cfg.env.speed_max)
     return Built(shape=shape, env=env, task=task, model=None if baseline else build_model(cfg),
                  rule=None if baseline else build_rule(cfg), reference=ref, u_max=float(cfg.u_max),
-                 role=cfg.element.role, eval_radius=float(cfg.env.eval_radius))
+                 role=cfg.element.role, eval_radius=float(cfg.env.eval_radius), reversal=_reversal(cfg))
 
 
 def build_shape(e: ElementConfig) -> geometry.Shape:

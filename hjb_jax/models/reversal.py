@@ -82,15 +82,16 @@ class ReversalModel(ValueModel):
         """The state dimension (the forward branch's)."""
         return self.forward.d
 
-    def _both(self, x: Float[Array, "N n"]):
+    def _at_both(self, fn, x: Float[Array, "N n"]):
+        """``fn`` of the forward branch at ``x`` and at ``S x`` in one call: each output's two halves."""
         n = x.shape[0]
-        V, u = self.forward.value_policy(jnp.concatenate([x, reverse_state(x, self.angle)]))
-        return V[:n], u[:n], V[n:], u[n:]
+        out = fn(jnp.concatenate([x, reverse_state(x, self.angle)]))
+        return jax.tree.map(lambda a: (a[:n], a[n:]), out)
 
     def branches(self, x: Float[Array, "N n"]):
         """``(V, u*, V_other, u*_other)``, each (N,) or (N, m): the smaller branch and the other one, each
-        with its input in the frame of ``x`` (the composer keeps an Eq. (11) row for both near the ridge)."""
-        Vf, uf, Vb, ub = self._both(x)
+        with its input in the frame of ``x`` (the composer keeps an Eq. (11) row for both)."""
+        (Vf, Vb), (uf, ub) = self._at_both(self.forward.value_policy, x)
         back = Vb < Vf
         ub = reverse_input(ub, self.speed)
         col = back[:, None]
@@ -102,25 +103,22 @@ class ReversalModel(ValueModel):
         return V, u
 
     def value(self, x: Float[Array, "N n"]) -> Float[Array, " N"]:
-        return jnp.minimum(self.forward.value(x), self.forward.value(reverse_state(x, self.angle)))
+        return jnp.minimum(*self._at_both(self.forward.value, x))
 
     def policy(self, x: Float[Array, "N n"]) -> Float[Array, "N m"]:
         return self.value_policy(x)[1]
 
     def grad_value(self, x: Float[Array, "N n"]) -> Float[Array, "N n"]:
         """grad of the smaller branch (``S`` is a shift: its Jacobian is the identity); (N, n) -> (N, n)."""
-        xr = reverse_state(x, self.angle)
-        back = self.forward.value(xr) < self.forward.value(x)
-        return jnp.where(back[:, None], self.forward.grad_value(xr), self.forward.grad_value(x))
+        Vf, Vb = self._at_both(self.forward.value, x)
+        gf, gb = self._at_both(self.forward.grad_value, x)
+        return jnp.where((Vb < Vf)[:, None], gb, gf)
 
     def value1(self, x: Float[Array, " n"]) -> Float[Array, ""]:
         return self.value(x[None])[0]
 
     def policy1(self, x: Float[Array, " n"]) -> Float[Array, " m"]:
         return self.policy(x[None])[0]
-
-    def trainable(self):
-        return jax.tree.map(eqx.is_inexact_array, self)
 
     def prepared(self) -> ReversalModel:
         return ReversalModel(self.forward.prepared(), self.angle, self.speed)

@@ -402,9 +402,8 @@ def _finish(cfg: C.TrainConfig, built: C.Built, out: Path, model, hist: dict, re
     from hjb_jax.runs.continual import drop_memory, save_memory
 
     jax.block_until_ready(model)
-    rev = built.env.robot.reversal if cfg.model.reversal else None
-    if rev is not None and not isinstance(model, ReversalModel):  # V = min(W, W o S) of the forward branch
-        model = ReversalModel(model, *rev)
+    if built.reversal is not None and not isinstance(model, ReversalModel):  # V = min(W, W o S) of the forward branch
+        model = ReversalModel(model, *built.reversal)
     prim = make_primitive(built, model)
     post_info, held = {}, None
     if skip_posterior is None:
