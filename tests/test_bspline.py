@@ -242,7 +242,8 @@ def _psi_quadrature(warp, x: np.ndarray) -> np.ndarray:
     independent of the closed-form softplus integral."""
     out = np.empty_like(x)
     for k in range(x.shape[1]):
-        a, w, r = warp.lo[k], warp.width, warp.ratio
+        a, w = warp.lo[k], warp.width
+        r = warp.ratio[k] if isinstance(warp.ratio, tuple) else warp.ratio
         far = a - 60 * w  # psi(far) = far to float64 precision
         for i, xi in enumerate(x[:, k]):
             t = np.linspace(far, xi, 40001)
@@ -276,6 +277,58 @@ def test_warped_basis_matches_brute_force_and_its_derivative():
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
     one = Warp([-1.0, -0.5], [1.0, 0.4], ratio=1.0)
     np.testing.assert_allclose(one(x)[0], x, atol=1e-12)  # ratio 1 is the identity
+
+
+def test_per_axis_ratios_warp_each_axis_by_its_own():
+    """A warp with one ratio per axis is, axis by axis, the one-ratio warp of that axis (checked
+    against the quadrature of its density); a ratio of 1 leaves its axis alone, and the grid gains
+    nodes on the refined axes only."""
+    from hjb_jax.models.bspline import Warp, grid_on_axes
+
+    warp = Warp([-1.0, -0.5, -0.6], [1.0, 0.4, 0.6], width=0.3, ratio=(2.5, 1.0, 3.0))
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-2.0, 2.0, (30, 3))
+    np.testing.assert_allclose(np.asarray(warp(x)[0]), _psi_quadrature(warp, x), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(warp(x)[0][:, 1]), x[:, 1], atol=1e-6)  # ratio 1: the identity
+    for k, r in ((0, 2.5), (2, 3.0)):
+        one = Warp([warp.lo[k]], [warp.hi[k]], width=0.3, ratio=r)
+        np.testing.assert_allclose(np.asarray(warp(x)[0][:, k]), np.asarray(one(x[:, k:k + 1])[0][:, 0]), atol=1e-6)
+    bounds, h = [(-2.0, 2.0)] * 3, [0.4] * 3
+    plain = grid_on_axes(bounds, h, (False,) * 3, degree=2)[2]
+    refined = grid_on_axes(bounds, h, (False,) * 3, warp, degree=2)[2]
+    assert refined[1] == plain[1] and refined[0] > plain[0] and refined[2] > plain[2]
+    assert Warp([0.0, 0.0], [1.0, 1.0], ratio=(2.0, 2.0)).ratio == (2.0, 2.0)
+    with pytest.raises(ValueError, match="one per axis"):
+        Warp([0.0, 0.0], [1.0, 1.0], ratio=(2.0, 2.0, 2.0))
+    with pytest.raises(ValueError, match="ratio >= 1"):
+        Warp([0.0, 0.0], [1.0, 1.0], ratio=(2.0, 0.5))
+
+
+def test_speed_refinement_warps_the_velocity_axes_and_round_trips():
+    """model.speed_refine (the double integrator's config): its velocity axes refined on
+    |w| <= model.speed_refine_halfwidth, its positions by model.refine; the warp survives the
+    primitive file; robots without velocity axes and bad values are refused by name."""
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.config import ConfigError, build_model, validate
+    from hjb_jax.primitive.core import _skeleton, model_spec
+
+    cfg, _ = train_config(["robot=double_integrator", "model.speed_refine=3", "model.speed_refine_halfwidth=0.5"])
+    m = build_model(validate(cfg))
+    assert m.warp.ratio == (2.0, 2.0, 3.0, 3.0) and m.warp.lo[2:] == (-0.5, -0.5) and m.warp.hi[2:] == (0.5, 0.5)
+    assert _skeleton(model_spec(m)).warp == m.warp
+    cfg.model.refine = 1.0  # velocity only: the positions keep the plain grid
+    m1 = build_model(validate(cfg))
+    x = jnp.asarray([[1.3, -0.7, 0.2, -1.1]])
+    np.testing.assert_allclose(np.asarray(m1.warp(x)[0][:, :2]), np.asarray(x[:, :2]), atol=1e-6)
+    cfg.model.speed_refine = 1.0
+    assert build_model(validate(cfg)).warp is None
+    for over, msg in ((["robot=unicycle", "model.speed_refine=2"], "relative-velocity axes: robot=unicycle"),
+                      (["model.speed_refine=2"], "relative-velocity axes: robot=single_integrator"),
+                      (["robot=double_integrator", "model.speed_refine=0.5"], "model.speed_refine must be >= 1"),
+                      (["robot=double_integrator", "model.speed_refine_halfwidth=1.5"], "halfwidth must lie")):
+        bad, _ = train_config(over)
+        with pytest.raises(ConfigError, match=msg):
+            validate(bad)
 
 
 def test_warp_round_trips_and_bad_warps_are_refused(tmp_path):

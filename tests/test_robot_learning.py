@@ -176,6 +176,12 @@ def test_robot_config_composes_and_bad_robots_are_refused():
 
 # --------------------------------------------------------------------------- small training runs
 
+# The double integrator's shipped grid is refined near the element in position and velocity
+# (conf/train/robot/double_integrator.yaml), which needs its 600,000 transitions: on 25,000 the
+# refined grid's acceleration pointed at the element with a mean cosine of only 0.67. The CI-sized
+# runs keep the plain grid and the smoothness they were measured with.
+UNREFINED_DI = ["model.refine=1", "model.speed_refine=1", "model.smoothness=0.05"]
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("robot, over, bar", [
@@ -183,7 +189,7 @@ def test_robot_config_composes_and_bad_robots_are_refused():
     # heading nodes) V rel. RMSE 0.049, cosine 0.807, below the heading-blind 0.088 (with 50k:
     # 0.134, above it); double integrator (50k, position nodes every 1 m) 0.176, cosine 0.906
     ("unicycle", ["trainer.n_envs=2000", "model.heading_spacing=0.8"], (0.06, 0.77)),
-    ("double_integrator", ["trainer.n_envs=1000", "model.knot_spacing=1.0"], (0.25, 0.85)),
+    ("double_integrator", ["trainer.n_envs=1000", "model.knot_spacing=1.0", *UNREFINED_DI], (0.25, 0.85)),
 ])
 def test_small_robot_run_meets_its_bar_and_round_trips(tmp_path, robot, over, bar):
     """hjb-train robot=... end to end, CI-sized: metrics.json against the robot's grid reference, a
@@ -242,7 +248,7 @@ def test_tiny_double_integrator_run_heads_for_the_element(tmp_path):
     from hjb_jax.runs.pipeline import run
 
     cfg, d = train_config(["robot=double_integrator", "progress=false", "trainer.n_envs=500",
-                           "trainer.posterior.enabled=false",
+                           "trainer.posterior.enabled=false", *UNREFINED_DI,
                            "model.knot_spacing=1.0", "model.speed_spacing=1.0", "reference=none", "figures=false"])
     with pytest.warns(UserWarning, match="trainer.row_residual: not built"):
         m = run(cfg, tmp_path, resolved=d)

@@ -165,19 +165,35 @@ def _state_axes(cfg: TrainConfig, robot: Robot, position_spacing: float) -> tupl
     return bounds, spacings
 
 
+_FAR = 1e4  # an axis whose refined interval lies this far out is not warped (psi is the identity on the grid)
+
+
 def _warp(cfg: TrainConfig, d: int) -> Warp | None:
-    """The warp of ``model.refine`` (None at 1: off): the box around the element (its boundary's
-    extent, grown by ``model.refine_margin``) refined ``model.refine`` times."""
+    """The warp of ``model.refine`` and ``model.speed_refine`` (None when both are 1: off).
+
+    Position: the box around the element (its boundary's extent, grown by ``model.refine_margin``)
+    refined ``model.refine`` times. A relative-velocity axis (a non-periodic axis past the position):
+    ``|w_k| <= model.speed_refine_halfwidth`` refined ``model.speed_refine`` times. Every other axis
+    (a heading) is left as it is."""
     m = cfg.model
-    if m.refine <= 1.0:
+    speed = m.speed_refine > 1.0 and d > 2
+    if m.refine <= 1.0 and not speed:
         return None
-    # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
-    pts = build_shape(cfg.element).outline()
-    lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
-    if d > 2:  # past the position the warp is the identity (its interval lies far outside)
-        lo = np.r_[lo, np.full(d - 2, 1e4)]
-        hi = np.r_[hi, np.full(d - 2, 1e4 + 1)]
-    return Warp(lo, hi, m.refine_width, m.refine)
+    if m.refine > 1.0:
+        # the outline's vertices in numpy (sampling boundary_points eagerly cost 2 s of small compiles)
+        pts = build_shape(cfg.element).outline()
+        lo, hi = pts.min(0) - m.refine_margin, pts.max(0) + m.refine_margin
+    else:
+        lo, hi = np.full(2, _FAR), np.full(2, _FAR + 1)
+    ratio = [max(m.refine, 1.0)] * 2
+    if d > 2:
+        periodic = build_robot(cfg).periodic[2:]
+        hw = float(m.speed_refine_halfwidth)
+        lo = np.r_[lo, [(_FAR if p or not speed else -hw) for p in periodic]]
+        hi = np.r_[hi, [(_FAR + 1 if p or not speed else hw) for p in periodic]]
+        ratio += [1.0 if p or not speed else float(m.speed_refine) for p in periodic]
+    # one ratio when every axis shares it (the form of the primitives written before speed_refine)
+    return Warp(lo, hi, m.refine_width, ratio[0] if len(set(ratio)) == 1 else tuple(ratio))
 
 
 def fit_transitions(cfg: TrainConfig) -> int:

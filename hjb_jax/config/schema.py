@@ -94,6 +94,11 @@ class ModelConfig:
     degree: int = 3  # bspline: 3 (cubic, 4^d weights per point) or 2 (quadratic, 3^d: the 3-D and 4-D default)
     heading_spacing: float = 0.8  # bspline: node spacing of a periodic axis (the unicycle's heading, rad)
     speed_spacing: float = 0.5  # bspline: node spacing of a relative-velocity axis (m/s)
+    # bspline, a robot with relative-velocity axes (the double integrator): those axes this many times
+    # finer on |w_k| <= speed_refine_halfwidth (the same warp as model.refine; 1: off). Near the element
+    # V is steepest there: at rest it grows as the square root of the distance.
+    speed_refine: float = 1.0
+    speed_refine_halfwidth: float = 0.6  # m/s
     # A robot that drives either way (Robot.reversal: the unicycle): learn the forward branch W from
     # folded transitions and keep V = min(W(x), W(x with the heading turned by pi)), so the ridge where
     # forward and reverse tie stays sharp (hjb_jax.models.reversal). Any model type.

@@ -101,6 +101,18 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     check_nonneg("model.smoothness", m.smoothness)
     if not float(check_finite("model.refine", m.refine)) >= 1.0:
         raise ConfigError(f"model.refine must be >= 1 (1: no refinement; got {m.refine})")
+    if not float(check_finite("model.speed_refine", m.speed_refine)) >= 1.0:
+        raise ConfigError(f"model.speed_refine must be >= 1 (1: no refinement; got {m.speed_refine})")
+    if m.speed_refine > 1.0:
+        if m.type != "bspline":
+            raise ConfigError(f"model.speed_refine refines a B-spline grid: model.type={m.type} has none (use 1)")
+        if robot.state_dim <= 2 or all(robot.periodic[2:]):
+            raise ConfigError(f"model.speed_refine refines relative-velocity axes: robot={cfg.robot.name} has none "
+                              "(use 1)")
+        hw = float(check_positive("model.speed_refine_halfwidth", m.speed_refine_halfwidth))
+        if not hw < cfg.env.speed_max:
+            raise ConfigError(f"model.speed_refine_halfwidth must lie in (0, env.speed_max = {cfg.env.speed_max}) "
+                              f"(got {hw})")
     check_nonneg("model.refine_margin", m.refine_margin)
     check_positive("model.refine_width", m.refine_width)
     check_positive("model.spacing", m.spacing)

@@ -81,31 +81,38 @@ class Warp(eqx.Module):
     Attributes:
         lo, hi: the refined interval ``[a_k, b_k]`` per axis.
         width: the logistic transition width ``w`` (> 0).
-        ratio: the refinement ``r >= 1`` inside the interval.
+        ratio: the refinement ``r >= 1`` inside the interval: one number for every axis, or one
+            per axis (the double integrator refines its positions and its velocities apart).
     """
 
     lo: tuple[float, ...] = eqx.field(static=True)
     hi: tuple[float, ...] = eqx.field(static=True)
     width: float = eqx.field(static=True)
-    ratio: float = eqx.field(static=True)
+    ratio: float | tuple[float, ...] = eqx.field(static=True)
 
-    def __init__(self, lo, hi, width: float = 0.3, ratio: float = 2.0):
+    def __init__(self, lo, hi, width: float = 0.3, ratio: float | tuple[float, ...] = 2.0):
         self.lo = tuple(float(v) for v in np.ravel(lo))
         self.hi = tuple(float(v) for v in np.ravel(hi))
-        self.width, self.ratio = float(width), float(ratio)
+        r = np.ravel(np.asarray(ratio, np.float64))
+        self.width = float(width)
+        self.ratio = float(r[0]) if r.size == 1 else tuple(float(v) for v in r)
         if len(self.lo) != len(self.hi) or not all(a < b for a, b in zip(self.lo, self.hi)):
             raise ValueError(f"model warp: lo {self.lo} must lie below hi {self.hi}, one pair per axis")
-        if not (self.width > 0 and self.ratio >= 1):
-            raise ValueError(f"model warp: width must be > 0 and ratio >= 1 (got {self.width}, {self.ratio})")
+        if r.size not in (1, len(self.lo)):
+            raise ValueError(f"model warp: ratio needs one number or one per axis ({len(self.lo)}; got {r.size})")
+        if not (self.width > 0 and np.all(r >= 1)):
+            raise ValueError(f"model warp: width must be > 0 and every ratio >= 1 (got {self.width}, {self.ratio})")
 
     def to_dict(self) -> dict:
-        return {"lo": list(self.lo), "hi": list(self.hi), "width": self.width, "ratio": self.ratio}
+        ratio = list(self.ratio) if isinstance(self.ratio, tuple) else self.ratio
+        return {"lo": list(self.lo), "hi": list(self.hi), "width": self.width, "ratio": ratio}
 
     def __call__(self, x):
         """``(psi(x), psi'(x))`` elementwise over the last axis (d,)."""
         x = jnp.asarray(x)
         a, b = jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype)
-        w, k = self.width, self.ratio - 1.0
+        w = self.width
+        k = self.ratio - 1.0 if isinstance(self.ratio, float) else jnp.asarray(self.ratio, x.dtype) - 1.0
         psi = x + k * w * (jax.nn.softplus((x - a) / w) - jax.nn.softplus((x - b) / w))
         dpsi = 1.0 + k * (jax.nn.sigmoid((x - a) / w) - jax.nn.sigmoid((x - b) / w))
         return psi, dpsi

@@ -1,15 +1,18 @@
 # @package _global_
 # The double integrator, state (p, w) in R^4 (relative position and velocity), input the
 # acceleration, cost 1/2 |a|^2 + q (MATH.md section 8). A 4-D state: the sparse critic on a
-# quadratic B-spline grid, coarse (position nodes every 0.75 m, velocity nodes every 0.75 m/s) so
-# that the banded Newton matrix stays affordable, relative speeds up to env.speed_max (1.5), the
-# actor by conjugate gradients (no band to factor). Measured on the static rectangle (discount
-# 0.1, seed 0, against the 4-D grid reference; 2-core CPU): position nodes every 1 m and 100k
-# transitions gave V rel. RMSE 0.145, cosine 0.931; every 0.75 m, 0.143 / 0.928; with 200k
-# transitions (the default) 0.131 / 0.933 in 141 s wall; 400k: 0.141 / 0.946. The error sits
-# within 1 m of the element (V 0.3 low there, band RMSE 0.43): V jumps at the boundary for a
-# velocity pointing away (position-only contact), which a smooth basis cannot follow; refining
-# the grid there (model.refine=2) starved the far nodes of data (0.16-0.22).
+# quadratic B-spline grid (position nodes every 0.75 m, velocity nodes every 0.75 m/s), relative
+# speeds up to env.speed_max (1.5), the actor by conjugate gradients (no band to factor).
+#
+# Refined near the element in position (model.refine) AND near zero relative velocity
+# (model.speed_refine), both 2x, with 600,000 transitions. Near the boundary V is steepest where
+# the velocity is small (from rest it grows as the square root of the distance), a smooth basis
+# has to pass below it there, and the maximal subsolution carries that deficit to every state
+# upstream. Measured on the static rectangle (discount 0.1, against the 4-D grid reference,
+# 2-core CPU; docs/robots.md has the table): the plain 0.75 grid gave V rel. RMSE 0.130 at 200k
+# transitions, 0.141 at 400k (more data, lower V); finer velocity nodes everywhere
+# (speed_spacing 0.5) 0.131; velocity refinement alone 0.132 (200k), 0.122 (300k); position
+# refinement alone starved the far nodes at 200k (0.16-0.22). Both together at 600k: 0.091.
 defaults:
   - override /model: bspline
 
@@ -19,9 +22,12 @@ model:
   degree: 2
   knot_spacing: 0.75
   speed_spacing: 0.75
-  refine: 1.0
+  refine: 2.0
+  speed_refine: 2.0
+  speed_refine_halfwidth: 0.6
+  smoothness: 0.01
 trainer:
-  n_envs: 4000
+  n_envs: 12000
   subsolution:
     actor: linear
     actor_cg_iters: 200
