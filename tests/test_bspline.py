@@ -325,7 +325,8 @@ def test_speed_refinement_warps_the_velocity_axes_and_round_trips():
     for over, msg in ((["robot=unicycle", "model.speed_refine=2"], "relative-velocity axes: robot=unicycle"),
                       (["model.speed_refine=2"], "relative-velocity axes: robot=single_integrator"),
                       (["robot=double_integrator", "model.speed_refine=0.5"], "model.speed_refine must be >= 1"),
-                      (["robot=double_integrator", "model.speed_refine_halfwidth=1.5"], "halfwidth must lie")):
+                      (["robot=double_integrator", "model.speed_refine=2", "model.speed_refine_halfwidth=1.5"],
+                       "speed_refine_halfwidth must lie")):
         bad, _ = train_config(over)
         with pytest.raises(ConfigError, match=msg):
             validate(bad)

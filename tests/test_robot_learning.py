@@ -176,10 +176,10 @@ def test_robot_config_composes_and_bad_robots_are_refused():
 
 # --------------------------------------------------------------------------- small training runs
 
-# The double integrator's shipped grid is refined near the element in position and velocity
-# (conf/train/robot/double_integrator.yaml), which needs its 600,000 transitions: on 25,000 the
-# refined grid's acceleration pointed at the element with a mean cosine of only 0.67. The CI-sized
-# runs keep the plain grid and the smoothness they were measured with.
+# The double integrator's shipped grid is refined near the element (conf/train/robot/
+# double_integrator.yaml), which needs its 600,000 transitions: on 25,000 a grid refined in
+# position and velocity pointed its acceleration at the element with a mean cosine of only 0.67.
+# The CI-sized runs keep the plain grid and the smoothness they were measured with.
 UNREFINED_DI = ["model.refine=1", "model.speed_refine=1", "model.smoothness=0.05"]
 
 
