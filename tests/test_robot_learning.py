@@ -153,6 +153,36 @@ def test_linear_actor_recovers_a_known_policy(cg):
 # --------------------------------------------------------------------------- the config
 
 
+def test_exploration_disc_grows_with_the_element_speed_only_for_velocity_inputs():
+    """A constant element velocity leaves the double integrator's relative dynamics unchanged (f at
+    any state, with and without it), so its moving element explores the static disc; the
+    unicycle, whose speed must keep pace with the element, gets the disc grown by |v|."""
+    import math
+
+    from hjb_jax import config as C
+    from hjb_jax.cli.train import train_config
+    from hjb_jax.element.robots import SingleIntegrator
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(8, 4)), jnp.float32)
+    di = DoubleIntegrator()
+    f0 = jax.vmap(lambda s: di.f(s, jnp.zeros(2)))(x)
+    f1 = jax.vmap(lambda s: di.f(s, jnp.asarray([0.8, -0.3])))(x)
+    np.testing.assert_array_equal(np.asarray(f0), np.asarray(f1))
+    assert not DoubleIntegrator.velocity_input and Unicycle.velocity_input and SingleIntegrator.velocity_input
+    radius = {}
+    for robot in ("double_integrator", "unicycle"):
+        for elem in ("rectangle", "car"):
+            cfg, _ = train_config([f"robot={robot}", f"element={elem}", "discount=0"])
+            env = C.build_env(C.validate(cfg))
+            assert not np.asarray(env.u_center).any()
+            radius[robot, elem] = (float(env.u_bound), cfg.env.explore_margin)
+    (r_static, m), (r_car, _) = radius["double_integrator", "rectangle"], radius["double_integrator", "car"]
+    assert r_car == pytest.approx(r_static) == pytest.approx(m * 1.0)  # sqrt(2 q / r) = 1
+    (u_static, m), (u_car, _) = radius["unicycle", "rectangle"], radius["unicycle", "car"]
+    assert u_static == pytest.approx(m * 1.0) and u_car == pytest.approx(m * (math.sqrt(1 + 0.64) + 0.8), rel=1e-6)
+
+
 def test_robot_config_composes_and_bad_robots_are_refused():
     from hjb_jax import config as C
     from hjb_jax.cli.train import train_config

@@ -140,8 +140,13 @@ def explore_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
     radius, center = u_star_disc(cfg)
     if cfg.robot.name != "single_integrator":
         # In the robot's own (scaled) inputs the element's velocity is no centre: a unicycle
-        # cancels it with (v, omega) at any heading, a double integrator's input is an
-        # acceleration. The R-ball at 0 grown by |v| holds the same u*.
+        # cancels it with (v, omega) at any heading; the R-ball at 0 grown by |v| holds the same u*.
+        # A double integrator's input is an acceleration (Robot.velocity_input False): a constant
+        # element velocity leaves its relative dynamics, and so its u*, unchanged, and the static
+        # disc holds them. Grown by |v| as well, the car's disc had 4.3 times the area: V rel. RMSE
+        # 0.169 against 0.091 with the static one (car at 0.8, 600,000 transitions, 2026-12-25).
+        if not build_robot(cfg).velocity_input:
+            return ev.explore_margin * math.sqrt(2 * cfg.cost.q / cfg.cost.r), (0.0, 0.0)
         v = float(np.linalg.norm(np.asarray(cfg.element.velocity, np.float64)))
         return ev.explore_margin * (radius + v), (0.0, 0.0)
     return ev.explore_margin * radius, center

@@ -86,9 +86,15 @@ class Robot(eqx.Module):
             cost: turning state coordinate ``angle_index`` by pi and negating input ``speed_index``
             leaves ``f``, ``g u`` and the cost unchanged (``hjb_jax.models.reversal``; the
             unicycle's ``(2, 0)``), or None.
+        velocity_input: whether the element's velocity shifts the optimal inputs: True where the
+            input sets the robot's velocity (to keep pace with a moving element it must match
+            the element's), False where it sets a higher derivative (the double integrator's
+            acceleration: a constant element velocity leaves its relative dynamics unchanged).
+            The exploration disc grows with the element's speed only when True.
     """
 
     reversal: ClassVar[tuple[int, int] | None] = None
+    velocity_input: ClassVar[bool] = True
     name: eqx.AbstractVar[str]
     state_dim: eqx.AbstractVar[int]
     input_dim: eqx.AbstractVar[int]
@@ -300,6 +306,7 @@ class DoubleIntegrator(Robot):
     """
 
     name: ClassVar[str] = "double_integrator"
+    velocity_input: ClassVar[bool] = False  # the input is an acceleration
     state_dim: ClassVar[int] = 4
     input_dim: ClassVar[int] = 2
     periodic: ClassVar[tuple[bool, ...]] = (False, False, False, False)
