@@ -144,7 +144,7 @@ def explore_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
         # A double integrator's input is an acceleration (Robot.velocity_input False): a constant
         # element velocity leaves its relative dynamics, and so its u*, unchanged, and the static
         # disc holds them. Grown by |v| as well, the car's disc had 4.3 times the area: V rel. RMSE
-        # 0.169 against 0.091 with the static one (car at 0.8, 600,000 transitions, 2026-12-25).
+        # 0.169 against 0.086 with the static one (car at 0.8, 600,000 transitions, 2026-12-25).
         if not build_robot(cfg).velocity_input:
             return ev.explore_margin * math.sqrt(2 * cfg.cost.q / cfg.cost.r), (0.0, 0.0)
         v = float(np.linalg.norm(np.asarray(cfg.element.velocity, np.float64)))

@@ -82,7 +82,7 @@ class Warp(eqx.Module):
         lo, hi: the refined interval ``[a_k, b_k]`` per axis.
         width: the logistic transition width ``w`` (> 0).
         ratio: the refinement ``r >= 1`` inside the interval: one number for every axis, or one
-            per axis (the double integrator refines its positions and its velocities apart).
+            per axis (``model.speed_refine`` refines a robot's velocities apart from its positions).
     """
 
     lo: tuple[float, ...] = eqx.field(static=True)
