@@ -11,7 +11,7 @@
 # against the 4-D grid reference, 2-core CPU; docs/robots.md has the table): the plain grid gave
 # V rel. RMSE 0.130 at 200k transitions and 0.141 at 400k and 600k (more data, lower V); refined
 # at 200k it starved the far nodes (0.16-0.22); refined at 600k: 0.086. Refining the velocities
-# near 0 as well (model.speed_refine=2) gave 0.091 in twice the time and memory.
+# near 0 as well (model.speed_refine=2) gave 0.091 in twice the time and 1.6 times the memory.
 defaults:
   - override /model: bspline
 
