@@ -178,9 +178,13 @@ def test_exploration_disc_grows_with_the_element_speed_only_for_velocity_inputs(
             assert not np.asarray(env.u_center).any()
             radius[robot, elem] = (float(env.u_bound), cfg.env.explore_margin)
     (r_static, m), (r_car, _) = radius["double_integrator", "rectangle"], radius["double_integrator", "car"]
-    assert r_car == pytest.approx(r_static) == pytest.approx(m * 1.0)  # sqrt(2 q / r) = 1
+    assert r_static == pytest.approx(m * 1.0) and r_car == pytest.approx(m * 1.0)  # sqrt(2 q / r) = 1
     (u_static, m), (u_car, _) = radius["unicycle", "rectangle"], radius["unicycle", "car"]
     assert u_static == pytest.approx(m * 1.0) and u_car == pytest.approx(m * (math.sqrt(1 + 0.64) + 0.8), rel=1e-6)
+    # the disc a config must cover (config.validate's explore_u_max warning) reads the same rule
+    from hjb_jax.config.build import u_star_disc
+
+    assert u_star_disc(C.validate(train_config(["robot=double_integrator", "element=car"])[0]))[1] == (0.0, 0.0)
 
 
 def test_robot_config_composes_and_bad_robots_are_refused():

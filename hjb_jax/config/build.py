@@ -120,8 +120,14 @@ def build_env(cfg: TrainConfig, shape=None, exploring: bool = True) -> EnvParams
 def u_star_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
     """``(radius, centre)`` of the disc that holds every optimal input of the element's task:
     ``|u* - v| <= sqrt(2 q / r + |v|^2)`` around the element's velocity ``v`` (Eq. (8)/(9),
-    MATH.md section 4; tested against both, tight to 10%)."""
+    MATH.md section 4; tested against both, tight to 10%).
+
+    ``v`` is the element's velocity as it shifts ``u*``: 0 for a robot whose input does not set its
+    velocity (``Robot.velocity_input`` False, the double integrator's acceleration), since a constant
+    element velocity then leaves the relative dynamics, and so ``u*``, unchanged."""
     v = np.asarray(cfg.element.velocity, np.float64)
+    if not build_robot(cfg).velocity_input:
+        v = np.zeros(2)
     return math.sqrt(2 * cfg.cost.q / cfg.cost.r + float(v @ v)), (float(v[0]), float(v[1]))
 
 
@@ -133,22 +139,17 @@ def explore_disc(cfg: TrainConfig) -> tuple[float, tuple[float, float]]:
     fewer samples than a wide disc at the origin. Why it matters: the subsolution rows bound the
     Hamiltonian only at the sampled inputs, so ``V`` comes out high by about half the squared
     distance from ``u*`` to its nearest sample; on the static rectangle the disc of radius 1.5
-    instead of 3 took V rel. RMSE from 0.022 to 0.003 (same 400,000 transitions)."""
+    instead of 3 took V rel. RMSE from 0.022 to 0.003 (same 400,000 transitions). The double
+    integrator's car at 0.8, whose disc had grown with the car's speed until 2026-12-25 (4.3 times
+    the area), gave 0.169 against 0.086 with the static one (600,000 transitions)."""
     ev = cfg.env
     if ev.explore == "disc":
         return float(ev.explore_u_max), (0.0, 0.0)
     radius, center = u_star_disc(cfg)
     if cfg.robot.name != "single_integrator":
         # In the robot's own (scaled) inputs the element's velocity is no centre: a unicycle
-        # cancels it with (v, omega) at any heading; the R-ball at 0 grown by |v| holds the same u*.
-        # A double integrator's input is an acceleration (Robot.velocity_input False): a constant
-        # element velocity leaves its relative dynamics, and so its u*, unchanged, and the static
-        # disc holds them. Grown by |v| as well, the car's disc had 4.3 times the area: V rel. RMSE
-        # 0.169 against 0.086 with the static one (car at 0.8, 600,000 transitions, 2026-12-25).
-        if not build_robot(cfg).velocity_input:
-            return ev.explore_margin * math.sqrt(2 * cfg.cost.q / cfg.cost.r), (0.0, 0.0)
-        v = float(np.linalg.norm(np.asarray(cfg.element.velocity, np.float64)))
-        return ev.explore_margin * (radius + v), (0.0, 0.0)
+        # cancels it with (v, omega) at any heading. The R-ball at 0 grown by |v| holds the same u*.
+        return ev.explore_margin * (radius + math.hypot(*center)), (0.0, 0.0)
     return ev.explore_margin * radius, center
 
 
@@ -173,14 +174,14 @@ def _state_axes(cfg: TrainConfig, robot: Robot, position_spacing: float) -> tupl
 _FAR = 1e4  # an axis whose refined interval lies this far out is not warped (psi is the identity on the grid)
 
 
-def _warp(cfg: TrainConfig, d: int) -> Warp | None:
+def _warp(cfg: TrainConfig, robot: Robot) -> Warp | None:
     """The warp of ``model.refine`` and ``model.speed_refine`` (None when both are 1: off).
 
     Position: the box around the element (its boundary's extent, grown by ``model.refine_margin``)
     refined ``model.refine`` times. A relative-velocity axis (a non-periodic axis past the position):
     ``|w_k| <= model.speed_refine_halfwidth`` refined ``model.speed_refine`` times. Every other axis
     (a heading) is left as it is."""
-    m = cfg.model
+    m, d = cfg.model, int(robot.state_dim)
     speed = m.speed_refine > 1.0 and d > 2
     if m.refine <= 1.0 and not speed:
         return None
@@ -192,7 +193,7 @@ def _warp(cfg: TrainConfig, d: int) -> Warp | None:
         lo, hi = np.full(2, _FAR), np.full(2, _FAR + 1)
     ratio = [max(m.refine, 1.0)] * 2
     if d > 2:
-        periodic = build_robot(cfg).periodic[2:]
+        periodic = robot.periodic[2:]
         hw = float(m.speed_refine_halfwidth)
         lo = np.r_[lo, [(_FAR if p or not speed else -hw) for p in periodic]]
         hi = np.r_[hi, [(_FAR + 1 if p or not speed else hw) for p in periodic]]
@@ -243,7 +244,7 @@ def knot_spacing(cfg: TrainConfig) -> float:
         return float(m.knot_spacing)
     k = float(m.transitions_per_weight)
     robot = build_robot(cfg)
-    warp = _warp(cfg, int(robot.state_dim))
+    warp = _warp(cfg, robot)
     n, cap = fit_transitions(cfg), _SPACING_CAP * float(cfg.env.domain_radius)
     s, step = FINEST_KNOT_SPACING, 0
     while (short := n < k * _grid_size(cfg, robot, warp, s)) and s < cap:
@@ -264,7 +265,7 @@ def _bspline(cfg: TrainConfig) -> BSplineModel:
     m = cfg.model
     robot = build_robot(cfg)
     d = int(robot.state_dim)
-    warp = _warp(cfg, d)
+    warp = _warp(cfg, robot)
     h = knot_spacing(cfg)
     if d == 2 and m.degree == 3:
         return BSplineModel.on_disc(cfg.env.domain_radius, h, smoothness=m.smoothness, warp=warp)
@@ -287,7 +288,7 @@ def build_residual_basis(cfg: TrainConfig) -> BSplineModel:
     rr = cfg.trainer.row_residual
     robot = build_robot(cfg)
     d = int(robot.state_dim)
-    warp = _warp(cfg, d)
+    warp = _warp(cfg, robot)
     if d == 2:
         return BSplineModel.on_disc(float(cfg.env.domain_radius), rr.spacing, m=1, warp=warp)
     # past 2-D never finer than the critic itself (its grid is what the robot's data cover)

@@ -67,7 +67,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if speed >= cfg.u_max:
         warnings.warn(f"element speed {speed:g} >= u_max {cfg.u_max:g}: the agent cannot outrun "
                       "this element", stacklevel=2)
-    need = speed + u_star_disc(cfg)[0]
+    radius, centre = u_star_disc(cfg)
+    need = float(np.hypot(*centre)) + radius
     if ev.explore == "disc" and ev.explore_u_max < need:
         warnings.warn(f"env.explore_u_max = {ev.explore_u_max:g} does not cover |u*| up to {need:.3g} "
                       "(|v| + sqrt(|v|^2 + 2q/r)): V will be overestimated where |u*| is larger "
@@ -106,7 +107,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if m.speed_refine > 1.0:
         if m.type != "bspline":
             raise ConfigError(f"model.speed_refine refines a B-spline grid: model.type={m.type} has none (use 1)")
-        if robot.state_dim <= 2 or all(robot.periodic[2:]):
+        if all(robot.periodic[2:]):  # no axis past the position, or headings only
             raise ConfigError(f"model.speed_refine refines relative-velocity axes: robot={cfg.robot.name} has none "
                               "(use 1)")
         hw = float(check_positive("model.speed_refine_halfwidth", m.speed_refine_halfwidth))
